@@ -1,0 +1,205 @@
+"""The `geohat-data` command line: parses arguments, calls one library entry point, prints."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from geohat_data import __version__
+
+
+def _fail(message: str, code: int = 2) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(code)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="geohat-data")
+def main() -> None:
+    """Datasets for GeoHAT: collect expert demonstrations, convert recordings, inspect and
+    validate zarr datasets, and load training windows."""
+
+
+@main.command()
+@click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
+def info(path: Path, as_json: bool) -> None:
+    """Summarize the dataset at PATH: episodes, steps, arrays (shape, dtype, chunks, size on
+    disk), bytes per step, episode lengths and success steps."""
+    from geohat_data.store.info import format_info, store_info
+    from geohat_data.store.reader import StoreError
+
+    try:
+        data = store_info(path)
+    except StoreError as exc:
+        _fail(str(exc))
+    click.echo(json.dumps(data, indent=2) if as_json else format_info(data))
+
+
+@main.command()
+@click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
+@click.option("--no-images", is_flag=True, help="Skip the per-pixel PointMap checks (fast).")
+def validate(path: Path, as_json: bool, no_images: bool) -> None:
+    """Check the dataset at PATH against schemas/dataset.schema.json and the format invariants
+    (lengths, monotonic episode ends, finite values, PointMaps zero exactly where invalid,
+    complete attributes, statistics). Exits 1 when any error is found."""
+    from geohat_data.store.validate import validate_store
+
+    report = validate_store(
+        path, images=not no_images, progress=not as_json and sys.stderr.isatty()
+    )
+    if as_json:
+        click.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        for err in report.errors:
+            click.echo(f"ERROR {err}")
+        for note in report.notes:
+            click.echo(f"note  {note}")
+        s = report.summary
+        status = "valid" if report.ok else f"INVALID ({len(report.errors)} error(s))"
+        click.echo(
+            f"{path}: {status}; {s.get('episodes', '?')} episodes, {s.get('steps', '?')} steps"
+        )
+    sys.exit(0 if report.ok else 1)
+
+
+@main.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Dataset to write (created, or appended to: recordings already in it are skipped).",
+)
+@click.option(
+    "--task", default=None, help="Task name stored in the dataset (default: from the recording)."
+)
+@click.option(
+    "--config",
+    default="maniskill_h5",
+    show_default=True,
+    help="Conversion definition: a name under pipelines/convert/ or a YAML path.",
+)
+@click.option(
+    "--camera",
+    "camera_map",
+    multiple=True,
+    metavar="RECORDED=NAME",
+    help="Map a recorded camera to a dataset camera, e.g. fetch_head=head (repeatable).",
+)
+@click.option(
+    "--keep-failed", is_flag=True, help="Keep episodes that never succeed (skipped by default)."
+)
+@click.option("--no-truncate", is_flag=True, help="Keep steps after the first success.")
+@click.option(
+    "--privileged-extra",
+    "privileged_extras",
+    multiple=True,
+    metavar="TERM",
+    help="Append an extra/<TERM> observation to the state (place tasks: obj_pose_wrt_base, "
+    "goal_pos_wrt_base, is_grasped). Repeatable.",
+)
+@click.option(
+    "--zero-head-actions", is_flag=True, help="Zero the head action dims, as MS-HAB does."
+)
+def convert(
+    inputs: tuple[Path, ...],
+    out: Path,
+    task: str | None,
+    config: str,
+    camera_map: tuple[str, ...],
+    keep_failed: bool,
+    no_truncate: bool,
+    privileged_extras: tuple[str, ...],
+    zero_head_actions: bool,
+) -> None:
+    """Convert recordings into a dataset. INPUTS: ManiSkill RecordEpisode / MS-HAB .h5 files
+    (each with its .json sidecar beside it)."""
+    from geohat_data.config import ConfigError
+    from geohat_data.sources.maniskill_h5 import H5ConvertError, convert_h5
+    from geohat_data.store.lock import StoreLockedError
+    from geohat_data.store.reader import StoreError
+
+    overrides: dict = {}
+    if camera_map:
+        try:
+            overrides["cameras"] = dict(item.split("=", 1) for item in camera_map)
+        except ValueError:
+            _fail(f"--camera expects RECORDED=NAME, got {camera_map}")
+    if keep_failed:
+        overrides["keep_failed"] = True
+    if no_truncate:
+        overrides["truncate_at_success"] = False
+    if privileged_extras:
+        overrides["privileged_extras"] = list(privileged_extras)
+    if zero_head_actions:
+        overrides["zero_head_actions"] = True
+    failed = 0
+    for path in inputs:
+        if path.suffix != ".h5":
+            _fail(f"{path}: not an .h5 recording (ROS bag conversion is not available yet)")
+        try:
+            report = convert_h5(path, out, task=task, config=config, progress=True, **overrides)
+        except (H5ConvertError, ConfigError, StoreError, StoreLockedError, ValueError) as exc:
+            click.echo(f"error: {exc}", err=True)
+            failed += 1
+            continue
+        click.echo(report.summary())
+    sys.exit(1 if failed else 0)
+
+
+@main.command()
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=Path("geohat_demo"),
+    show_default=True,
+    help="Folder for the recording and the dataset.",
+)
+@click.option("--episodes", default=3, show_default=True, help="Episodes to record.")
+@click.option("--steps", default=40, show_default=True, help="Steps per episode.")
+@click.option("--seed", default=0, show_default=True)
+def demo(out_dir: Path, episodes: int, steps: int, seed: int) -> None:
+    """Offline end-to-end run: record a few Fetch episodes in ManiSkill's built-in PickCube scene
+    with ManiSkill's own RecordEpisode wrapper (random smooth actions), convert them into a
+    dataset, validate it and print `info`. Needs no download and no GPU."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    from geohat_data.sources.maniskill_h5 import convert_h5
+    from geohat_data.sources.record_demo import record_demo_episodes
+    from geohat_data.store.info import format_info, store_info
+    from geohat_data.store.validate import validate_store
+
+    click.echo(
+        f"recording {episodes} episodes x {steps} steps (PickCube-v1, Fetch, 2 RGB-D cameras)..."
+    )
+    h5_path = record_demo_episodes(
+        out_dir / "recording", num_episodes=episodes, max_steps=steps, seed=seed
+    )
+    store_path = out_dir / "pick_cube_demo.zarr"
+    # Random actions never succeed: keep every episode whole.
+    report = convert_h5(
+        h5_path,
+        store_path,
+        task="pick_cube_demo",
+        progress=True,
+        keep_failed=True,
+        truncate_at_success=False,
+    )
+    click.echo(report.summary())
+    result = validate_store(store_path)
+    click.echo(f"validate: {'valid' if result.ok else 'INVALID: ' + '; '.join(result.errors)}")
+    click.echo(format_info(store_info(store_path)))
+    sys.exit(0 if result.ok else 1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""The in-memory Episode record that every source (sim rollouts, ManiSkill h5, ROS bags) yields.
+
+An Episode holds per-step arrays, already in dataset form (PointMaps, not depth), plus its
+metadata. Only `store.writer.EpisodeWriter` turns Episodes into zarr; nothing else writes a store.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+CAMERA_NAMES = ("head", "wrist")
+
+
+@dataclass
+class CameraFrames:
+    """One camera over an episode of T steps.
+
+    rgb: (T, H, W, 3) uint8. pointmap: (T, H, W, 3) float32, XYZ in the camera's own OpenCV frame
+    (x right, y down, z forward) multiplied by the PointMap scale, 0 where invalid.
+    pointmap_valid: (T, H, W) bool. intrinsic_cv: (3, 3) or (T, 3, 3) float, pixels.
+    """
+
+    rgb: np.ndarray
+    pointmap: np.ndarray
+    pointmap_valid: np.ndarray
+    intrinsic_cv: np.ndarray
+
+    def per_step_intrinsics(self) -> np.ndarray:
+        """(T, 3, 3) float32, repeating a constant K."""
+        k = np.asarray(self.intrinsic_cv, dtype=np.float32)
+        if k.ndim == 2:
+            k = np.broadcast_to(k, (self.rgb.shape[0], 3, 3))
+        return np.ascontiguousarray(k)
+
+
+@dataclass
+class Episode:
+    """A whole episode: observation t and the action executed right after it, for t < T."""
+
+    cameras: dict[str, CameraFrames]
+    state: np.ndarray  # (T, S) float32
+    action: np.ndarray  # (T, A) float32
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return int(self.state.shape[0])
+
+    def check(self, image_size: tuple[int, int] | None = None) -> None:
+        """Raise ValueError naming the array at fault if shapes, dtypes or lengths disagree."""
+        t = self.length
+        if t == 0:
+            raise ValueError("episode has no steps")
+        if self.state.ndim != 2 or self.action.ndim != 2:
+            raise ValueError(
+                f"state must be (T, S) and action (T, A); got {self.state.shape}, {self.action.shape}"
+            )
+        if self.action.shape[0] != t:
+            raise ValueError(f"action has {self.action.shape[0]} steps, state has {t}")
+        for name, cam in self.cameras.items():
+            if cam.rgb.dtype != np.uint8 or cam.rgb.ndim != 4 or cam.rgb.shape[-1] != 3:
+                raise ValueError(
+                    f"{name}/rgb must be (T, H, W, 3) uint8; got {cam.rgb.shape} {cam.rgb.dtype}"
+                )
+            h, w = cam.rgb.shape[1:3]
+            if image_size is not None and (h, w) != tuple(image_size):
+                raise ValueError(
+                    f"{name}/rgb is {h}x{w}, the dataset stores {image_size[0]}x{image_size[1]}"
+                )
+            if cam.pointmap.shape != (t, h, w, 3):
+                raise ValueError(
+                    f"{name}/pointmap must be {(t, h, w, 3)}; got {cam.pointmap.shape}"
+                )
+            if cam.pointmap_valid.shape != (t, h, w) or cam.pointmap_valid.dtype != np.bool_:
+                raise ValueError(
+                    f"{name}/pointmap_valid must be {(t, h, w)} bool; got "
+                    f"{cam.pointmap_valid.shape} {cam.pointmap_valid.dtype}"
+                )
+            if cam.rgb.shape[0] != t:
+                raise ValueError(f"{name}/rgb has {cam.rgb.shape[0]} steps, state has {t}")
+            k = np.asarray(cam.intrinsic_cv)
+            if k.shape not in ((3, 3), (t, 3, 3)):
+                raise ValueError(
+                    f"{name}/intrinsic_cv must be (3, 3) or ({t}, 3, 3); got {k.shape}"
+                )
+        for key, arr in (("state", self.state), ("action", self.action)):
+            if not np.all(np.isfinite(arr)):
+                bad = np.argwhere(~np.isfinite(arr))[0]
+                raise ValueError(f"{key} has a non-finite value at step {bad[0]}, dim {bad[1]}")

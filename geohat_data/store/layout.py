@@ -1,0 +1,129 @@
+"""Turn a declarative layout (`pipelines/layouts/*.yaml`) into zarr array definitions.
+
+Keys are paths under the store's `data/` group: `<camera>/<name>` for per-camera arrays,
+`<name>` for per-step vectors. Every array is (T, ...) with time on axis 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from zarr.codecs import BloscCodec, TransposeCodec
+
+from geohat_data.config import ConfigError, load_file, resolve_pipeline
+
+DEFAULT_LAYOUT = "geohat_v1"
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """One array of the dataset: `data/<key>` with shape (T, *step_shape)."""
+
+    key: str
+    dtype: str
+    step_shape: tuple[int, ...]
+    chunk_steps: int
+    shard_steps: int | None
+    codec: str
+
+
+def load_layout(name_or_path: str = DEFAULT_LAYOUT) -> dict[str, Any]:
+    """Load and schema-check a layout file (`pipelines/layouts/<name>.yaml` or a path)."""
+    path = resolve_pipeline("layouts", name_or_path)
+    layout = load_file(path, "layout")
+    for group in ("camera_arrays", "step_arrays"):
+        for key, spec in layout[group].items():
+            if spec["codec"] not in layout["codecs"]:
+                raise ConfigError(
+                    f"{path}: {group}/{key}/codec '{spec['codec']}' is not defined under codecs"
+                )
+    return layout
+
+
+def _resolve_shape(shape: list[Any], sizes: dict[str, int], where: str) -> tuple[int, ...]:
+    out = []
+    for dim in shape:
+        if isinstance(dim, str):
+            if dim not in sizes:
+                raise ConfigError(f"layout {where}: unknown size placeholder {dim}")
+            out.append(int(sizes[dim]))
+        else:
+            out.append(int(dim))
+    return tuple(out)
+
+
+def array_specs(
+    layout: dict[str, Any],
+    cameras: dict[str, dict[str, Any]],
+    state_dim: int,
+    action_dim: int,
+) -> dict[str, ArraySpec]:
+    """All arrays a store with these cameras and dimensions holds, keyed by path under data/."""
+    specs: dict[str, ArraySpec] = {}
+    for cam, cam_info in cameras.items():
+        sizes = {"{H}": int(cam_info["height"]), "{W}": int(cam_info["width"])}
+        for name, spec in layout["camera_arrays"].items():
+            key = f"{cam}/{name}"
+            specs[key] = ArraySpec(
+                key,
+                spec["dtype"],
+                _resolve_shape(spec["step_shape"], sizes, key),
+                spec["chunk_steps"],
+                spec.get("shard_steps"),
+                spec["codec"],
+            )
+    sizes = {"{S}": state_dim, "{A}": action_dim}
+    for name, spec in layout["step_arrays"].items():
+        specs[name] = ArraySpec(
+            name,
+            spec["dtype"],
+            _resolve_shape(spec["step_shape"], sizes, name),
+            spec["chunk_steps"],
+            spec.get("shard_steps"),
+            spec["codec"],
+        )
+    return specs
+
+
+def zarr_codecs(codec: dict[str, Any], spec: ArraySpec) -> dict[str, Any]:
+    """`filters` and `compressors` arguments for `zarr.Group.create_array`."""
+    from zarr.codecs.numcodecs import Delta, FixedScaleOffset
+
+    filters: list[Any] = []
+    if codec.get("transpose_hwc_to_chw"):
+        if len(spec.step_shape) != 3:
+            raise ConfigError(
+                f"layout: transpose_hwc_to_chw needs (T, H, W, C) arrays, not {spec.key}"
+            )
+        filters.append(TransposeCodec(order=(0, 3, 1, 2)))
+    if "fixed_scale" in codec:
+        fs = codec["fixed_scale"]
+        filters.append(
+            FixedScaleOffset(
+                offset=0,
+                scale=fs["scale"],
+                dtype="<f4",
+                astype=f"<i{2 if fs['astype'] == 'int16' else 4}",
+            )
+        )
+    if "delta" in codec:
+        dt = {"uint8": "|u1", "int16": "<i2", "int32": "<i4"}[codec["delta"]]
+        filters.append(Delta(dtype=dt))
+    compressors: list[Any] = []
+    if "blosc" in codec:
+        b = codec["blosc"]
+        kwargs = {"cname": b["cname"], "clevel": b["clevel"], "shuffle": b["shuffle"]}
+        if "typesize" in b:
+            kwargs["typesize"] = b["typesize"]
+        compressors.append(BloscCodec(**kwargs))
+    return {"filters": filters, "compressors": compressors}
+
+
+def fixed_scale_limit(codec: dict[str, Any]) -> float | None:
+    """The largest |value| a fixed-scale (quantizing) codec can store, or None if unbounded."""
+    if "fixed_scale" not in codec:
+        return None
+    fs = codec["fixed_scale"]
+    top = 32767 if fs["astype"] == "int16" else 2**31 - 1
+    return top / float(fs["scale"])

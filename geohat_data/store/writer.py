@@ -1,0 +1,397 @@
+"""EpisodeWriter: append whole episodes to a store, crash-safe, one writer at a time.
+
+Commit protocol (zarr-python's LocalStore replaces each file atomically, so every single write
+is all-or-nothing; a crash can only stop the sequence between two writes):
+  1. data arrays: resize to the new length, write the episode's rows;
+  2. per-episode metadata (`meta/episodes`, `meta/pointmap_acc/...`);
+  3. the boundary: `meta/episode_ends` grows by one element holding the new end (the commit);
+  4. the statistics snapshot in the root attributes (a cache, recomputed on open if stale).
+On open, everything past the committed prefix is trimmed, so a store interrupted at any point
+holds exactly the episodes whose step 3 finished.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from geohat_data import __version__
+from geohat_data.embodiment import Embodiment
+from geohat_data.episode import Episode
+from geohat_data.store.layout import (
+    DEFAULT_LAYOUT,
+    ArraySpec,
+    array_specs,
+    fixed_scale_limit,
+    load_layout,
+    zarr_codecs,
+)
+from geohat_data.store.lock import StoreLock
+from geohat_data.store.reader import (
+    EPISODE_ENDS,
+    EPISODE_META,
+    FORMAT_VERSION,
+    POINTMAP_ACC,
+    StoreError,
+    _all_arrays,
+    committed_episode_count,
+)
+from geohat_data.store.stats import POINTMAP_HIST_BINS, dataset_stats, pointmap_accumulator
+
+POINTMAP_SCALE = 0.2
+MAX_DEPTH_M = 3.0
+_META_CHUNK = 64
+
+
+class EpisodeWriter:
+    """Append-only writer of one store (a context manager; also `close()`).
+
+    Creating a store needs `embodiment`, `cameras` ({name: {"height": H, "width": W}}), `task`
+    and `source`; reopening an existing one checks that any of them given still match.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        embodiment: Embodiment | None = None,
+        cameras: dict[str, dict[str, Any]] | None = None,
+        task: str | None = None,
+        source: str | None = None,
+        attrs: dict[str, Any] | None = None,
+        layout: str = DEFAULT_LAYOUT,
+        pointmap_scale: float = POINTMAP_SCALE,
+        max_depth_m: float = MAX_DEPTH_M,
+    ) -> None:
+        self.path = Path(path)
+        self._lock = StoreLock(self.path).acquire()
+        try:
+            if (self.path / "zarr.json").is_file():
+                self._open_existing(embodiment, cameras, task)
+            else:
+                if embodiment is None or cameras is None or task is None or source is None:
+                    raise StoreError(
+                        f"{self.path}: creating a store needs embodiment, cameras, task and source"
+                    )
+                self._create(
+                    embodiment,
+                    cameras,
+                    task,
+                    source,
+                    attrs or {},
+                    layout,
+                    pointmap_scale,
+                    max_depth_m,
+                )
+            self._load_state()
+        except BaseException:
+            self._lock.release()
+            raise
+
+    # ----------------------------------------------------------------- creation / recovery
+    def _create(
+        self,
+        embodiment: Embodiment,
+        cameras: dict[str, dict[str, Any]],
+        task: str,
+        source: str,
+        attrs: dict[str, Any],
+        layout_name: str,
+        scale: float,
+        max_depth_m: float,
+    ) -> None:
+        layout = load_layout(layout_name)
+        # "a", not "w": "w" would wipe the directory, lock file included (no zarr.json is here).
+        root = zarr.open_group(str(self.path), mode="a", zarr_format=3)
+        root.attrs.update(
+            {
+                **attrs,
+                "geohat_format": {"version": FORMAT_VERSION, "layout": layout},
+                "task": task,
+                "source": source,
+                "embodiment": embodiment.to_attrs(),
+                "control_hz": embodiment.control_hz,
+                "cameras": {
+                    cam: {
+                        "height": int(info["height"]),
+                        "width": int(info["width"]),
+                        "frame": "opencv (x right, y down, z forward)",
+                        "intrinsic_cv": None,
+                        "intrinsics_constant": True,
+                        **{k: v for k, v in info.items() if k not in ("height", "width")},
+                    }
+                    for cam, info in cameras.items()
+                },
+                "pointmap": {
+                    "scale": scale,
+                    "valid_depth_m": [0.0, max_depth_m],
+                    "valid_rule": f"0 < depth_m <= {max_depth_m} and finite",
+                    "frame": "camera_opencv",
+                    "pixel_center": "x = (u + 0.5 - cx) z / fx, y = (v + 0.5 - cy) z / fy",
+                    "invalid_value": 0.0,
+                },
+                "created": {
+                    "by": f"geohat-data {__version__}",
+                    "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                },
+            }
+        )
+        data = root.create_group("data")
+        for spec in array_specs(
+            layout, cameras, embodiment.state_dim, embodiment.action_dim
+        ).values():
+            self._create_array(data, spec, layout["codecs"][spec.codec])
+        meta = root.create_group("meta")
+        meta.create_array("episode_ends", shape=(0,), chunks=(1024,), dtype="int64", fill_value=0)
+        meta.create_array("episodes", shape=(0,), chunks=(_META_CHUNK,), dtype=str)
+        for cam in cameras:
+            g = meta.require_group(f"pointmap_acc/{cam}")
+            g.create_array("count", shape=(0,), chunks=(1024,), dtype="int64", fill_value=0)
+            g.create_array(
+                "moments", shape=(0, 3, 4), chunks=(256, 3, 4), dtype="float64", fill_value=0
+            )
+            g.create_array(
+                "hist",
+                shape=(0, 3, POINTMAP_HIST_BINS),
+                chunks=(16, 3, POINTMAP_HIST_BINS),
+                dtype="int32",
+                fill_value=0,
+            )
+
+    @staticmethod
+    def _create_array(group: zarr.Group, spec: ArraySpec, codec: dict[str, Any]) -> None:
+        chunks = (spec.chunk_steps, *spec.step_shape)
+        shards = (spec.shard_steps, *spec.step_shape) if spec.shard_steps else None
+        parent, _, name = spec.key.rpartition("/")
+        target = group.require_group(parent) if parent else group
+        target.create_array(
+            name,
+            shape=(0, *spec.step_shape),
+            chunks=chunks,
+            shards=shards,
+            dtype=spec.dtype,
+            fill_value=False if spec.dtype == "bool" else 0,
+            **zarr_codecs(codec, spec),
+        )
+
+    def _open_existing(
+        self,
+        embodiment: Embodiment | None,
+        cameras: dict[str, dict[str, Any]] | None,
+        task: str | None,
+    ) -> None:
+        root = zarr.open_group(str(self.path), mode="r+", zarr_format=3)
+        fmt = root.attrs.get("geohat_format", {})
+        if fmt.get("version") != FORMAT_VERSION:
+            raise StoreError(f"{self.path}: not a geohat store of format version {FORMAT_VERSION}")
+        attrs = dict(root.attrs)
+        if embodiment is not None and attrs["embodiment"] != embodiment.to_attrs():
+            raise StoreError(
+                f"{self.path}: holds embodiment '{attrs['embodiment'].get('name')}' with other "
+                f"state/action dimensions than the '{embodiment.name}' being written"
+            )
+        if cameras is not None:
+            have = {c: (i["height"], i["width"]) for c, i in attrs["cameras"].items()}
+            want = {c: (int(i["height"]), int(i["width"])) for c, i in cameras.items()}
+            if have != want:
+                raise StoreError(f"{self.path}: holds cameras {have}, not {want}")
+        if task is not None and attrs.get("task") != task:
+            raise StoreError(f"{self.path}: holds task '{attrs.get('task')}', not '{task}'")
+        self._recover(root)
+
+    def _recover(self, root: zarr.Group) -> None:
+        """Trim everything an interrupted append left past the committed prefix."""
+        data = _all_arrays(root["data"])
+        meta_arrays = {k: a for k, a in _all_arrays(root["meta"]).items() if k != "episode_ends"}
+        ends_arr = root[EPISODE_ENDS]
+        ends = np.asarray(ends_arr[:], dtype=np.int64)
+        n = committed_episode_count(
+            ends, [a.shape[0] for a in data.values()], [a.shape[0] for a in meta_arrays.values()]
+        )
+        if ends.shape[0] > n:
+            # Zero the stale tail while it is still in bounds, so a later grow can never read an
+            # old end back as if it were committed.
+            ends_arr[n:] = 0
+            ends_arr.resize((n,))
+        steps = int(ends[n - 1]) if n else 0
+        for arr in data.values():
+            if arr.shape[0] != steps:
+                arr.resize((steps, *arr.shape[1:]))
+        for arr in meta_arrays.values():
+            if arr.shape[0] != n:
+                arr.resize((n, *arr.shape[1:]))
+        for partial in self.path.rglob("*.partial"):
+            partial.unlink(missing_ok=True)
+
+    def _load_state(self) -> None:
+        self.root = zarr.open_group(str(self.path), mode="r+", zarr_format=3)
+        self.attrs = dict(self.root.attrs)
+        self.embodiment = Embodiment(self.attrs["embodiment"])
+        self.cameras = list(self.attrs["cameras"])
+        self.layout = self.attrs["geohat_format"]["layout"]
+        self._data = _all_arrays(self.root["data"])
+        self._ends_arr = self.root[EPISODE_ENDS]
+        self._ends = np.asarray(self._ends_arr[:], dtype=np.int64)
+        self._meta_arr = self.root[EPISODE_META]
+        self._state = np.asarray(self._data["state"][:], dtype=np.float32)
+        self._action = np.asarray(self._data["action"][:], dtype=np.float32)
+        self._acc = {
+            cam: {
+                name: np.asarray(self.root[f"{POINTMAP_ACC}/{cam}/{name}"][:])
+                for name in ("count", "moments", "hist")
+            }
+            for cam in self.cameras
+        }
+        self._pointmap_limit = fixed_scale_limit(
+            self.layout["codecs"][self.layout["camera_arrays"]["pointmap"]["codec"]]
+        )
+        snap = self.attrs.get("stats") or {}
+        if snap.get("num_episodes") != self.num_episodes or snap.get("num_steps") != self.num_steps:
+            self._write_stats()
+
+    # --------------------------------------------------------------------------- appending
+    @property
+    def num_episodes(self) -> int:
+        return int(self._ends.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return int(self._ends[-1]) if self._ends.shape[0] else 0
+
+    def episode_meta(self) -> list[dict[str, Any]]:
+        """Metadata of every committed episode (e.g. to skip work already done)."""
+        n = self.num_episodes
+        return [json.loads(str(s)) for s in self._meta_arr[:n]] if n else []
+
+    def _check(self, ep: Episode) -> None:
+        cams = self.attrs["cameras"]
+        if set(ep.cameras) != set(cams):
+            raise ValueError(
+                f"{self.path}: episode has cameras {sorted(ep.cameras)}, store has {sorted(cams)}"
+            )
+        for cam, frames in ep.cameras.items():
+            ep_size = (cams[cam]["height"], cams[cam]["width"])
+            ep.check(image_size=ep_size)
+            pm, valid = frames.pointmap, frames.pointmap_valid
+            if np.any(pm[~valid] != 0):
+                t = int(np.argwhere(np.any(pm != 0, axis=-1) & ~valid)[0, 0])
+                raise ValueError(f"{cam}/pointmap is non-zero at an invalid pixel (step {t})")
+            if not np.all(np.isfinite(pm)):
+                raise ValueError(f"{cam}/pointmap has non-finite values")
+            if np.any(pm[..., 2][valid] <= 0):
+                raise ValueError(f"{cam}/pointmap has a valid point with z <= 0")
+            if (
+                self._pointmap_limit is not None
+                and pm.size
+                and np.abs(pm).max() > self._pointmap_limit
+            ):
+                raise ValueError(
+                    f"{cam}/pointmap reaches |{np.abs(pm).max():.3f}|, beyond what the layout's "
+                    f"quantized storage holds ({self._pointmap_limit:.3f}); is the scale applied?"
+                )
+        if ep.state.shape[1] != self.embodiment.state_dim:
+            raise ValueError(
+                f"state has {ep.state.shape[1]} dims, embodiment '{self.embodiment.name}' has {self.embodiment.state_dim}"
+            )
+        if ep.action.shape[1] != self.embodiment.action_dim:
+            raise ValueError(
+                f"action has {ep.action.shape[1]} dims, embodiment '{self.embodiment.name}' has {self.embodiment.action_dim}"
+            )
+
+    def append(self, episode: Episode) -> int:
+        """Write one whole episode and commit it; returns its index."""
+        self._check(episode)
+        start, length = self.num_steps, episode.length
+        stop = start + length
+        columns: dict[str, np.ndarray] = {
+            "state": episode.state.astype(np.float32, copy=False),
+            "action": episode.action.astype(np.float32, copy=False),
+        }
+        for cam, frames in episode.cameras.items():
+            columns[f"{cam}/rgb"] = frames.rgb
+            columns[f"{cam}/pointmap"] = frames.pointmap.astype(np.float32, copy=False)
+            columns[f"{cam}/pointmap_valid"] = frames.pointmap_valid
+            columns[f"{cam}/intrinsic_cv"] = frames.per_step_intrinsics()
+        # 1. data
+        for key, arr in self._data.items():
+            if key not in columns:
+                raise ValueError(f"{self.path}: episode does not provide data/{key}")
+            arr.resize((stop, *arr.shape[1:]))
+            arr[start:stop] = columns[key]
+        # 2. per-episode metadata
+        index = self.num_episodes
+        meta = {**episode.meta, "index": index, "length": length, "start": start}
+        self._meta_arr.resize((index + 1,))
+        self._meta_arr[index] = json.dumps(meta, default=_json_default)
+        accs = {}
+        for cam, frames in episode.cameras.items():
+            acc = pointmap_accumulator(frames.pointmap, frames.pointmap_valid)
+            accs[cam] = acc
+            for name in ("count", "moments", "hist"):
+                target = self.root[f"{POINTMAP_ACC}/{cam}/{name}"]
+                target.resize((index + 1, *target.shape[1:]))
+                target[index] = acc[name]
+        # 3. commit
+        self._ends_arr.resize((index + 1,))
+        self._ends_arr[index] = stop
+        # in-memory bookkeeping, then 4. the statistics snapshot
+        self._ends = np.append(self._ends, stop)
+        self._state = np.concatenate([self._state, columns["state"]])
+        self._action = np.concatenate([self._action, columns["action"]])
+        for cam, acc in accs.items():
+            for name in ("count", "moments", "hist"):
+                self._acc[cam][name] = np.concatenate(
+                    [self._acc[cam][name], np.asarray(acc[name])[None]]
+                )
+        self._update_camera_intrinsics(episode)
+        self._write_stats()
+        return index
+
+    def _update_camera_intrinsics(self, episode: Episode) -> None:
+        cams = self.attrs["cameras"]
+        changed = False
+        for cam, frames in episode.cameras.items():
+            k = frames.per_step_intrinsics()
+            info = cams[cam]
+            if not info["intrinsics_constant"]:
+                continue
+            first = np.asarray(info["intrinsic_cv"]) if info["intrinsic_cv"] is not None else k[0]
+            if np.allclose(k, first[None], atol=1e-5):
+                if info["intrinsic_cv"] is None:
+                    info["intrinsic_cv"] = first.astype(float).tolist()
+                    changed = True
+            else:
+                info["intrinsic_cv"] = None
+                info["intrinsics_constant"] = False
+                changed = True
+        if changed:
+            self.root.attrs["cameras"] = cams
+
+    def _write_stats(self) -> None:
+        stats = dataset_stats(self._state, self._action, self._acc, self.num_episodes)
+        self.root.attrs["stats"] = stats
+        self.attrs["stats"] = stats
+
+    def close(self) -> None:
+        self._lock.release()
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"episode metadata value of type {type(obj).__name__} is not JSON-serializable")

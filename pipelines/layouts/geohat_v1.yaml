@@ -1,0 +1,60 @@
+# On-disk layout of a geohat dataset: dtype, chunking, sharding and codecs per array.
+# Chosen by measurement (README "Storage layout"; bench/bench_storage.py reprints the figures).
+name: geohat_v1
+# Per-camera arrays live under data/<camera>/<key>; {H}, {W} are the camera's image size.
+camera_arrays:
+  rgb:
+    dtype: uint8
+    step_shape: ["{H}", "{W}", 3]
+    chunk_steps: 16
+    shard_steps: null
+    codec: image_planar_delta_u8
+  pointmap:
+    dtype: float32
+    step_shape: ["{H}", "{W}", 3]
+    chunk_steps: 16
+    shard_steps: null
+    codec: pointmap_int16_planar_delta
+  pointmap_valid:
+    dtype: bool
+    step_shape: ["{H}", "{W}"]
+    chunk_steps: 16
+    shard_steps: null
+    codec: mask
+  intrinsic_cv:
+    dtype: float32
+    step_shape: [3, 3]
+    chunk_steps: 4096
+    shard_steps: null
+    codec: lowdim
+# Per-step vectors under data/<key>; {S}, {A} are the embodiment's state and action sizes.
+step_arrays:
+  state:
+    dtype: float32
+    step_shape: ["{S}"]
+    chunk_steps: 4096
+    shard_steps: null
+    codec: lowdim
+  action:
+    dtype: float32
+    step_shape: ["{A}"]
+    chunk_steps: 4096
+    shard_steps: null
+    codec: lowdim
+codecs:
+  # Planar (C, H, W) order + byte delta along rows turns flat rendered regions into zero runs.
+  image_planar_delta_u8:
+    transpose_hwc_to_chw: true
+    delta: uint8
+    blosc: {cname: zstd, clevel: 3, shuffle: shuffle, typesize: 1}
+  # Stored as int16 in units of 1e-4 (scaled) = 0.5 mm of real distance; decoded to float32.
+  # Exact zeros stay zero, so "invalid <=> all-zero" survives the round trip.
+  pointmap_int16_planar_delta:
+    transpose_hwc_to_chw: true
+    fixed_scale: {scale: 10000, astype: int16}
+    delta: int16
+    blosc: {cname: zstd, clevel: 3, shuffle: shuffle, typesize: 2}
+  mask:
+    blosc: {cname: zstd, clevel: 3, shuffle: bitshuffle, typesize: 1}
+  lowdim:
+    blosc: {cname: zstd, clevel: 3, shuffle: shuffle, typesize: 4}

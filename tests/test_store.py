@@ -1,0 +1,263 @@
+"""EpisodeWriter, reader, statistics, validation and crash safety on real zarr stores."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from geohat_data.embodiment import Embodiment
+from geohat_data.store.lock import StoreLockedError
+from geohat_data.store.reader import StoreError, open_store
+from geohat_data.store.validate import validate_store
+from geohat_data.store.writer import EpisodeWriter
+from geohat_data.synthetic import synthetic_episode
+from tests.helpers.append_forever import CAMERAS, episode_for
+
+REPO = Path(__file__).resolve().parent.parent
+HELPER = [sys.executable, "-m", "tests.helpers.append_forever"]
+
+
+@pytest.fixture(scope="module")
+def emb() -> Embodiment:
+    return Embodiment.load("fetch_mshab")
+
+
+def _write(path: Path, emb: Embodiment, seeds: list[int], length: int = 12) -> list:
+    eps = [synthetic_episode(emb, length + s, seed=s) for s in seeds]
+    with EpisodeWriter(path, embodiment=emb, cameras=CAMERAS, task="t", source="synthetic") as w:
+        for ep in eps:
+            w.append(ep)
+    return eps
+
+
+def test_round_trip_and_metadata(tmp_path: Path, emb: Embodiment) -> None:
+    eps = _write(tmp_path / "s.zarr", emb, [0, 1, 2])
+    store = open_store(tmp_path / "s.zarr")
+    assert store.num_episodes == 3
+    assert store.episode_ends.tolist() == np.cumsum([e.length for e in eps]).tolist()
+    for i, ep in enumerate(eps):
+        got = store.load_episode(i)
+        np.testing.assert_array_equal(got.state, ep.state)
+        np.testing.assert_array_equal(got.action, ep.action)
+        for cam in CAMERAS:
+            np.testing.assert_array_equal(got.cameras[cam].rgb, ep.cameras[cam].rgb)
+            np.testing.assert_array_equal(
+                got.cameras[cam].pointmap_valid, ep.cameras[cam].pointmap_valid
+            )
+            # int16 storage in steps of 1e-4 (scaled): at most half a step of error, zeros exact.
+            np.testing.assert_allclose(
+                got.cameras[cam].pointmap, ep.cameras[cam].pointmap, atol=5.1e-5, rtol=0
+            )
+            assert np.all(got.cameras[cam].pointmap[~ep.cameras[cam].pointmap_valid] == 0)
+        meta = store.episode_meta(i)
+        assert meta["seed"] == i and meta["length"] == ep.length and meta["index"] == i
+    assert store.attrs["cameras"]["head"]["intrinsics_constant"] is True
+    np.testing.assert_allclose(
+        store.attrs["cameras"]["head"]["intrinsic_cv"], eps[0].cameras["head"].intrinsic_cv
+    )
+
+
+def test_stats_match_numpy_and_survive_reopen(tmp_path: Path, emb: Embodiment) -> None:
+    path = tmp_path / "s.zarr"
+    eps = _write(path, emb, [3, 4])
+    _write(path, emb, [5])  # reopen and append
+    eps.append(synthetic_episode(emb, 17, seed=5))
+    stats = open_store(path).stats()
+    state = np.concatenate([e.state for e in eps]).astype(np.float64)
+    assert stats["num_episodes"] == 3 and stats["num_steps"] == state.shape[0]
+    np.testing.assert_allclose(stats["state"]["mean"], state.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(stats["state"]["min"], state.min(0))
+    np.testing.assert_allclose(
+        stats["state"]["quantiles"]["q0.5"], np.quantile(state, 0.5, axis=0), rtol=1e-6
+    )
+    pts = np.concatenate(
+        [e.cameras["head"].pointmap[e.cameras["head"].pointmap_valid] for e in eps]
+    ).astype(np.float64)
+    pm = stats["pointmap"]["head"]
+    assert pm["count"] == pts.shape[0]
+    np.testing.assert_allclose(pm["mean"], pts.mean(0), atol=1e-6)
+    np.testing.assert_allclose(pm["std"], pts.std(0), atol=1e-5)
+    np.testing.assert_allclose(pm["min"], pts.min(0), atol=1e-6)
+    # Histogram quantiles are exact to one bin (0.002).
+    np.testing.assert_allclose(pm["quantiles"]["q0.5"], np.quantile(pts, 0.5, axis=0), atol=0.0021)
+
+
+def test_reopen_checks_layout(tmp_path: Path, emb: Embodiment) -> None:
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0])
+    with pytest.raises(StoreError, match="cameras"):
+        EpisodeWriter(path, embodiment=emb, cameras={"head": {"height": 64, "width": 64}})
+    with pytest.raises(StoreError, match="task"):
+        EpisodeWriter(path, task="other")
+    spec = dict(emb.spec, name="other", state={"names": [f"s{i}" for i in range(5)]})
+    with pytest.raises(StoreError, match="embodiment"):
+        EpisodeWriter(path, embodiment=Embodiment(spec))
+
+
+def test_bad_episodes_are_refused_without_writing(tmp_path: Path, emb: Embodiment) -> None:
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0])
+    ep = synthetic_episode(emb, 10, seed=1)
+    ep.cameras["head"].pointmap[0, 0, 0] = (0.1, 0.1, 0.1)
+    ep.cameras["head"].pointmap_valid[0, 0, 0] = False
+    with EpisodeWriter(path) as w:
+        with pytest.raises(ValueError, match="head/pointmap is non-zero at an invalid pixel"):
+            w.append(ep)
+        bad_state = synthetic_episode(emb, 10, seed=2)
+        bad_state.state[3, 4] = np.nan
+        with pytest.raises(ValueError, match="state has a non-finite value at step 3, dim 4"):
+            w.append(bad_state)
+        assert w.num_episodes == 1
+    assert validate_store(path).ok
+
+
+def test_interrupted_append_is_trimmed(tmp_path: Path, emb: Embodiment) -> None:
+    """Replay the writer's steps 1-2 and half of 3 by hand, as a crash would leave them."""
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0, 1])
+    committed = open_store(path).num_steps
+    root = zarr.open_group(str(path), mode="r+")
+    for key in ("state", "action", "head/rgb"):
+        arr = root[f"data/{key}"]
+        arr.resize((committed + 7, *arr.shape[1:]))
+        arr[committed:] = 1
+    ends = root["meta/episode_ends"]
+    ends.resize((3,))  # grown, but the new end never written: reads as 0
+    report = validate_store(path)
+    assert report.ok, report.errors
+    assert any("uncommitted" in n for n in report.notes)
+    assert open_store(path).num_episodes == 2
+    with EpisodeWriter(path) as w:
+        assert w.num_episodes == 2 and w.num_steps == committed
+        w.append(synthetic_episode(emb, 5, seed=9))
+    store = open_store(path)
+    assert store.num_episodes == 3 and store.arrays["head/rgb"].shape[0] == committed + 5
+    assert validate_store(path).notes == []
+
+
+def test_validate_names_the_fault(tmp_path: Path, emb: Embodiment) -> None:
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0, 1])
+    root = zarr.open_group(str(path), mode="r+")
+    pm = root["data/wrist/pointmap"]
+    valid = np.asarray(root["data/wrist/pointmap_valid"][20])
+    frame = np.asarray(pm[20])
+    v, u = np.argwhere(~valid)[0]
+    frame[v, u] = (0.5, 0.5, 0.5)
+    pm[20] = frame
+    root["data/state"][4, 2] = np.inf
+    report = validate_store(path)
+    assert not report.ok
+    assert any(
+        e.startswith("data/wrist/pointmap[20] (episode 1, step 8): non-zero at 1 invalid")
+        for e in report.errors
+    ), report.errors
+    assert any(e.startswith("data/state[4, 2]: not finite") for e in report.errors)
+    attrs = dict(root.attrs)
+    del attrs["control_hz"]
+    root.attrs.put(attrs)
+    report = validate_store(path)
+    assert any("control_hz" in e for e in report.errors)
+
+
+def test_validate_cli_json_and_exit_code(tmp_path: Path, emb: Embodiment) -> None:
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0])
+    ok = subprocess.run(
+        [sys.executable, "-m", "geohat_data.cli", "validate", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["ok"] is True
+    zarr.open_group(str(path), mode="r+")["meta/episode_ends"][0] = 10**6
+    bad = subprocess.run(
+        [sys.executable, "-m", "geohat_data.cli", "validate", str(path)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
+    assert bad.returncode == 1 and "meta/episode_ends[0]" in bad.stdout
+    info = subprocess.run(
+        [sys.executable, "-m", "geohat_data.cli", "info", str(tmp_path / "s.zarr"), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
+    assert info.returncode == 0 and json.loads(info.stdout)["episodes"] == 0
+
+
+def _start_helper(path: Path, limit: int, *extra: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
+    return subprocess.Popen(
+        [*HELPER, str(path), str(limit), *extra],
+        cwd=REPO,
+        env=env,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_second_writer_is_refused_and_stale_lock_recovered(tmp_path: Path, emb: Embodiment) -> None:
+    path = tmp_path / "s.zarr"
+    holder = _start_helper(path, 1, "hold")
+    try:
+        lines = [holder.stdout.readline() for _ in range(3)]
+        assert lines[-1].strip() == "finished", (
+            lines,
+            holder.stderr.read() if holder.poll() is not None else "",
+        )
+        with pytest.raises(StoreLockedError, match=f"pid {holder.pid}"):
+            EpisodeWriter(path)
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    with EpisodeWriter(path) as w:  # the dead holder's lock is free again
+        assert w.num_episodes == 1
+
+
+def test_sigkill_at_random_points_leaves_a_valid_store(tmp_path: Path, emb: Embodiment) -> None:
+    """Kill a writer with SIGKILL at random moments, again and again, resuming the same store."""
+    path = tmp_path / "kill.zarr"
+    rng = random.Random(1234)
+    kills = 0
+    total_done = 0
+    for _round in range(16):
+        proc = _start_helper(path, 10**6)
+        opened = proc.stdout.readline().split()
+        assert opened and opened[0] == "open", proc.stderr.read()
+        start_count = int(opened[1])
+        time.sleep(rng.uniform(0.0, 1.5))
+        proc.send_signal(signal.SIGKILL)
+        out, _ = proc.communicate()
+        kills += 1
+        done = [int(line.split()[1]) for line in out.splitlines() if line.startswith("done")]
+        printed = start_count + len(done)
+        report = validate_store(path)
+        assert report.ok, (report.errors, _round)
+        store = open_store(path)
+        # The kill can land after a commit but before its "done" line: at most one more.
+        assert store.num_episodes in (printed, printed + 1), (store.num_episodes, printed)
+        total_done = store.num_episodes
+    assert kills == 16 and total_done >= 3, total_done
+    store = open_store(path)
+    for i in range(store.num_episodes):
+        ref = episode_for(i, emb)
+        got = store.load_episode(i)
+        assert got.length == ref.length
+        np.testing.assert_array_equal(got.action, ref.action)
+        np.testing.assert_array_equal(got.cameras["wrist"].rgb, ref.cameras["wrist"].rgb)
+    assert store.stats()["num_episodes"] == store.num_episodes
