@@ -1,32 +1,25 @@
 """Locate the project's declarative files (`pipelines/`, `schemas/`), in a checkout or installed.
 
-`pipelines/` and `schemas/` sit at the repository's top level and are installed as the data
-packages `geohat_data.pipelines` and `geohat_data.schemas` (see pyproject.toml), so the same
-lookup works for an editable install, a wheel and a plain source checkout.
+`pipelines/` and `schemas/` sit at the repository's top level; a wheel installs them inside the
+package as `geohat_data/pipelines` and `geohat_data/schemas` (see pyproject.toml). A source
+checkout or an editable install finds them beside the package.
 """
 
 from __future__ import annotations
 
-import importlib.resources
 from pathlib import Path
 
-_CHECKOUT_ROOT = Path(__file__).resolve().parent.parent
+_PACKAGE_DIR = Path(__file__).resolve().parent
 
 
 def _data_dir(name: str) -> Path:
-    try:
-        found = importlib.resources.files(f"geohat_data.{name}")
-        path = Path(str(found))
+    candidates = (_PACKAGE_DIR / name, _PACKAGE_DIR.parent / name)
+    for path in candidates:
         if path.is_dir():
             return path
-    except (ModuleNotFoundError, TypeError):
-        pass
-    path = _CHECKOUT_ROOT / name
-    if path.is_dir():
-        return path
     raise FileNotFoundError(
-        f"geohat-data cannot find its '{name}/' folder (looked in the installed package "
-        f"geohat_data.{name} and in {path}); reinstall with `pip install -e .`"
+        f"geohat-data cannot find its '{name}/' folder (looked in {candidates[0]} and "
+        f"{candidates[1]}); reinstall the package (`pip install -e .` in a checkout)"
     )
 
 

@@ -22,23 +22,23 @@ POINTMAP_HIST_BINS = 1500
 def pointmap_accumulator(pointmap: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
     """Mergeable summary of one episode's valid points: count, moments (3, 4) = per axis
     [sum, sum of squares, min, max], histogram (3, bins)."""
-    pts = pointmap[valid].astype(np.float64)  # (n, 3)
-    count = np.int64(pts.shape[0])
+    # (3, n): per-axis reductions over contiguous rows are several times faster than axis-0
+    # reductions of an (n, 3) array.
+    pts = np.ascontiguousarray(pointmap[valid].T)
+    count = np.int64(pts.shape[1])
     moments = np.zeros((3, 4), dtype=np.float64)
     hist = np.zeros((3, POINTMAP_HIST_BINS), dtype=np.int64)
     if count:
-        moments[:, 0] = pts.sum(axis=0)
-        moments[:, 1] = np.einsum("ij,ij->j", pts, pts)
-        moments[:, 2] = pts.min(axis=0)
-        moments[:, 3] = pts.max(axis=0)
+        # Sums accumulate in float64 (an episode has millions of points); the rest stays float32.
+        moments[:, 0] = pts.sum(axis=1, dtype=np.float64)
+        moments[:, 1] = np.einsum("ij,ij->i", pts, pts, dtype=np.float64)
+        moments[:, 2] = pts.min(axis=1)
+        moments[:, 3] = pts.max(axis=1)
         lo, hi = POINTMAP_HIST_RANGE
-        idx = np.clip(
-            ((pts - lo) * (POINTMAP_HIST_BINS / (hi - lo))).astype(np.int64),
-            0,
-            POINTMAP_HIST_BINS - 1,
-        )
+        scaled = (pts - np.float32(lo)) * np.float32(POINTMAP_HIST_BINS / (hi - lo))
+        idx = np.clip(scaled, 0, POINTMAP_HIST_BINS - 1).astype(np.intp)
         for axis in range(3):
-            hist[axis] = np.bincount(idx[:, axis], minlength=POINTMAP_HIST_BINS)
+            hist[axis] = np.bincount(idx[axis], minlength=POINTMAP_HIST_BINS)
     else:
         moments[:, 2] = np.inf
         moments[:, 3] = -np.inf
