@@ -54,9 +54,9 @@ def test_round_trip_and_metadata(tmp_path: Path, emb: Embodiment) -> None:
             np.testing.assert_array_equal(
                 got.cameras[cam].pointmap_valid, ep.cameras[cam].pointmap_valid
             )
-            # int16 storage in steps of 1e-4 (scaled): at most half a step of error, zeros exact.
+            # int16 storage in steps of 2e-4 (scaled): at most half a step of error, zeros exact.
             np.testing.assert_allclose(
-                got.cameras[cam].pointmap, ep.cameras[cam].pointmap, atol=5.1e-5, rtol=0
+                got.cameras[cam].pointmap, ep.cameras[cam].pointmap, atol=1.01e-4, rtol=0
             )
             assert np.all(got.cameras[cam].pointmap[~ep.cameras[cam].pointmap_valid] == 0)
         meta = store.episode_meta(i)

@@ -120,10 +120,10 @@ def zarr_codecs(codec: dict[str, Any], spec: ArraySpec) -> dict[str, Any]:
     return {"filters": filters, "compressors": compressors}
 
 
-def fixed_scale_limit(codec: dict[str, Any]) -> float | None:
-    """The largest |value| a fixed-scale (quantizing) codec can store, or None if unbounded."""
+def fixed_scale_limits(codec: dict[str, Any]) -> tuple[float, float] | None:
+    """(step, largest |value|) of a fixed-scale (quantizing) codec, or None if it is exact."""
     if "fixed_scale" not in codec:
         return None
     fs = codec["fixed_scale"]
     top = 32767 if fs["astype"] == "int16" else 2**31 - 1
-    return top / float(fs["scale"])
+    return 1.0 / float(fs["scale"]), top / float(fs["scale"])

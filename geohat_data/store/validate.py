@@ -20,7 +20,7 @@ from geohat_data.store.reader import EPISODE_META, DatasetStore, StoreError, _al
 from geohat_data.store.stats import dataset_stats
 
 REQUIRED_EPISODE_KEYS = ("source", "task", "length", "index", "start")
-# Quantized PointMap storage (1e-4 steps) may round a point at the depth limit slightly past it.
+# Quantized PointMap storage (2e-4 steps) may round a point at the depth limit slightly past it.
 _Z_LIMIT_SLACK = 1e-4
 
 

@@ -27,7 +27,7 @@ from geohat_data.store.layout import (
     DEFAULT_LAYOUT,
     ArraySpec,
     array_specs,
-    fixed_scale_limit,
+    fixed_scale_limits,
     load_layout,
     zarr_codecs,
 )
@@ -247,7 +247,7 @@ class EpisodeWriter:
             }
             for cam in self.cameras
         }
-        self._pointmap_limit = fixed_scale_limit(
+        self._pointmap_quant = fixed_scale_limits(
             self.layout["codecs"][self.layout["camera_arrays"]["pointmap"]["codec"]]
         )
         snap = self.attrs.get("stats") or {}
@@ -285,15 +285,18 @@ class EpisodeWriter:
                 raise ValueError(f"{cam}/pointmap has non-finite values")
             if np.any(pm[..., 2][valid] <= 0):
                 raise ValueError(f"{cam}/pointmap has a valid point with z <= 0")
-            if (
-                self._pointmap_limit is not None
-                and pm.size
-                and np.abs(pm).max() > self._pointmap_limit
-            ):
-                raise ValueError(
-                    f"{cam}/pointmap reaches |{np.abs(pm).max():.3f}|, beyond what the layout's "
-                    f"quantized storage holds ({self._pointmap_limit:.3f}); is the scale applied?"
-                )
+            if self._pointmap_quant is not None and pm.size:
+                step, limit = self._pointmap_quant
+                if np.abs(pm).max() > limit:
+                    raise ValueError(
+                        f"{cam}/pointmap reaches |{np.abs(pm).max():.3f}|, beyond what the layout's "
+                        f"quantized storage holds ({limit:.3f}); is the scale applied?"
+                    )
+                # A valid point must not round to the all-zero "invalid" value.
+                if np.any(pm[..., 2][valid] < step / 2):
+                    raise ValueError(
+                        f"{cam}/pointmap has a valid point closer than the storage step {step:g}"
+                    )
         if ep.state.shape[1] != self.embodiment.state_dim:
             raise ValueError(
                 f"state has {ep.state.shape[1]} dims, embodiment '{self.embodiment.name}' has {self.embodiment.state_dim}"

@@ -47,13 +47,14 @@ codecs:
     transpose_hwc_to_chw: true
     delta: uint8
     blosc: {cname: zstd, clevel: 3, shuffle: shuffle, typesize: 1}
-  # Stored as int16 in units of 1e-4 (scaled) = 0.5 mm of real distance; decoded to float32.
-  # Exact zeros stay zero, so "invalid <=> all-zero" survives the round trip.
+  # Stored as int16 in steps of 2e-4 (scaled) = 1 mm of real distance, the depth resolution of
+  # both the simulator (int16 mm) and the RealSense (16UC1 mm): z stays exact, x and y move by at
+  # most 0.5 mm. Decoded to float32. Exact zeros stay zero, so "invalid <=> all-zero" survives.
   pointmap_int16_planar_delta:
     transpose_hwc_to_chw: true
-    fixed_scale: {scale: 10000, astype: int16}
+    fixed_scale: {scale: 5000, astype: int16}
     delta: int16
-    blosc: {cname: zstd, clevel: 3, shuffle: shuffle, typesize: 2}
+    blosc: {cname: zstd, clevel: 4, shuffle: shuffle, typesize: 2}
   mask:
     blosc: {cname: zstd, clevel: 3, shuffle: bitshuffle, typesize: 1}
   lowdim:
