@@ -1,0 +1,50 @@
+"""Shared pytest fixtures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+# Episode lengths of the shared ManiSkill recording: one long episode, one short, one medium.
+MANISKILL_STEPS_PER_EPISODE = (30, 12, 24)
+
+
+@pytest.fixture(scope="session")
+def maniskill_recording_live(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """A real RecordEpisode recording (Fetch in PickCube-v1, random-walk actions), made once per
+    session because the first rendering env costs 10-20 s. Returns {"h5": Path, "tcp_wrt_base":
+    {episode: (rows, 7) live `base_link.pose.inv() * tcp.pose`}, "joint_names": [...]}."""
+    from geohat_data.sources.record_demo import record_demo_episodes
+
+    live: dict[int, list[np.ndarray]] = {}
+    joint_names: list[str] = []
+
+    def on_step(env: Any, episode: int, row: int) -> None:
+        agent = env.agent
+        if not joint_names:
+            joint_names.extend(j.name for j in agent.robot.get_active_joints())
+        pose = agent.base_link.pose.inv() * agent.tcp.pose
+        live.setdefault(episode, []).append(pose.raw_pose.cpu().numpy()[0].astype(np.float64))
+
+    h5 = record_demo_episodes(
+        tmp_path_factory.mktemp("maniskill"),
+        num_episodes=len(MANISKILL_STEPS_PER_EPISODE),
+        max_steps=max(MANISKILL_STEPS_PER_EPISODE),
+        steps_per_episode=MANISKILL_STEPS_PER_EPISODE,
+        on_step=on_step,
+    )
+    return {
+        "h5": h5,
+        "tcp_wrt_base": {ep: np.stack(rows) for ep, rows in live.items()},
+        "joint_names": joint_names,
+    }
+
+
+@pytest.fixture(scope="session")
+def maniskill_recording(maniskill_recording_live: dict[str, Any]) -> Path:
+    """Path of the shared RecordEpisode .h5 (its .json sidecar lies beside it). Read-only:
+    copy it before editing."""
+    return maniskill_recording_live["h5"]
