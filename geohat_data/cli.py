@@ -109,6 +109,10 @@ def validate(path: Path, as_json: bool, no_images: bool) -> None:
 @click.option(
     "--zero-head-actions", is_flag=True, help="Zero the head action dims, as MS-HAB does."
 )
+@click.option(
+    "--no-clip-actions", is_flag=True, help="Store actions as recorded, not clipped to [-1, 1]."
+)
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
 def convert(
     inputs: tuple[Path, ...],
     out: Path,
@@ -119,6 +123,8 @@ def convert(
     no_truncate: bool,
     privileged_extras: tuple[str, ...],
     zero_head_actions: bool,
+    no_clip_actions: bool,
+    no_progress: bool,
 ) -> None:
     """Convert recordings into a dataset. INPUTS: ManiSkill RecordEpisode / MS-HAB .h5 files
     (each with its .json sidecar beside it)."""
@@ -141,17 +147,23 @@ def convert(
         overrides["privileged_extras"] = list(privileged_extras)
     if zero_head_actions:
         overrides["zero_head_actions"] = True
+    if no_clip_actions:
+        overrides["clip_actions"] = False
     failed = 0
     for path in inputs:
         if path.suffix != ".h5":
             _fail(f"{path}: not an .h5 recording (ROS bag conversion is not available yet)")
         try:
-            report = convert_h5(path, out, task=task, config=config, progress=True, **overrides)
+            report = convert_h5(
+                path, out, task=task, config=config, progress=not no_progress, **overrides
+            )
         except (H5ConvertError, ConfigError, StoreError, StoreLockedError, ValueError) as exc:
             click.echo(f"error: {exc}", err=True)
             failed += 1
             continue
         click.echo(report.summary())
+        if report.converted == 0 and report.skipped_existing == 0:
+            click.echo(f"warning: {path}: no episode was converted (see the skips above)", err=True)
     sys.exit(1 if failed else 0)
 
 
