@@ -54,6 +54,7 @@ def store_info(path: str | Path) -> dict[str, Any]:
                     "ratio": (raw / disk) if disk and raw else None,
                 }
             )
+    arrays.sort(key=lambda a: a["key"])
     lengths = store.episode_lengths
     metas = store.all_episode_meta()
     success = np.array([m["success_step"] for m in metas if m.get("success_step") is not None])

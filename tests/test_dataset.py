@@ -1,0 +1,433 @@
+"""GeoHATDataset and Normalizer on small synthetic stores written with EpisodeWriter."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from geohat_data.dataset import GeoHATDataset, Normalizer, make_loader, pooled_stats
+from geohat_data.embodiment import Embodiment
+from geohat_data.store.reader import DatasetStore, open_store
+from geohat_data.store.writer import EpisodeWriter
+from geohat_data.synthetic import synthetic_episode
+
+torch.set_num_threads(1)
+
+CAMERAS = {"head": {"height": 128, "width": 128}, "wrist": {"height": 128, "width": 128}}
+H = 16
+# Episode lengths below and above the horizon, so some windows pad and some do not.
+LENGTHS_A = (20, 9, 14, 25, 11)
+LENGTHS_B = (12, 18, 7)
+GRIPPER = 7  # the absolute dim of fetch_mshab
+HEAD = (8, 9)  # held at 0 in every episode, as MS-HAB records them: constant dims
+
+
+def _write(path: Path, emb: Embodiment, lengths: tuple[int, ...], seed0: int) -> Path:
+    with EpisodeWriter(path, embodiment=emb, cameras=CAMERAS, task="t", source="synthetic") as w:
+        for i, n in enumerate(lengths):
+            ep = synthetic_episode(emb, n, seed=seed0 + i)
+            if emb.action_dim == 13:
+                ep.action[:, list(HEAD)] = 0.0
+            w.append(ep)
+    return path
+
+
+@pytest.fixture(scope="module")
+def emb() -> Embodiment:
+    return Embodiment.load("fetch_mshab")
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory: pytest.TempPathFactory, emb: Embodiment) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("stores")
+    small = Embodiment({
+        "name": "tiny_arm",
+        "control_hz": 10,
+        "state": {"names": [f"q{i}" for i in range(8)]},
+        "action": {
+            "dims": [{"name": f"j{i}", "kind": "delta"} for i in range(6)]
+            + [{"name": "gripper", "kind": "absolute"}]
+            + [{"name": "vx", "kind": "velocity"}, {"name": "wz", "kind": "velocity"}],
+            "subspaces": {"arm": list(range(7)), "base": [7, 8]},
+        },
+    })
+    return {
+        "a": _write(root / "a.zarr", emb, LENGTHS_A, 0),
+        "b": _write(root / "b.zarr", emb, LENGTHS_B, 10),
+        "tiny": _write(root / "tiny.zarr", small, (5,), 20),
+    }
+
+
+@pytest.fixture(scope="module")
+def raw_a(stores: dict[str, Path]) -> dict[str, np.ndarray]:
+    s = open_store(stores["a"])
+    out = {k: s.read(k) for k in ("state", "action", "head/rgb", "head/pointmap",
+                                   "head/pointmap_valid", "wrist/pointmap")}
+    out["starts"], out["ends"] = s.episode_starts, s.episode_ends
+    return out
+
+
+@pytest.fixture(scope="module")
+def ds_all(stores: dict[str, Path]) -> GeoHATDataset:
+    return GeoHATDataset(stores["a"], split="all", horizon=H)
+
+
+def _window(raw: dict[str, np.ndarray], ep: int, t: int) -> np.ndarray:
+    s, e = raw["starts"][ep], raw["ends"][ep]
+    return raw["action"][s + t: min(s + t + H, e)]
+
+
+def _assert_trees_equal(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], dict):
+            _assert_trees_equal(a[k], b[k])
+        else:
+            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+            assert torch.equal(a[k], b[k]), k
+
+
+# ------------------------------------------------------------------------------ windows
+def test_layout_and_windows_equal_raw(ds_all: GeoHATDataset, raw_a: dict) -> None:
+    assert len(ds_all) == sum(LENGTHS_A) and ds_all.num_episodes == len(LENGTHS_A)
+    b = ds_all.get_batch(np.arange(len(ds_all)))
+    n_arm, n_base = len(ds_all.embodiment.arm_dims), len(ds_all.embodiment.base_dims)
+    assert b["rgb"]["head"].shape == (len(ds_all), 3, 126, 126) and b["rgb"]["head"].dtype == torch.uint8
+    assert b["pointmap"]["wrist"].shape == (len(ds_all), 126, 126, 3)
+    assert b["pointmap_valid"]["head"].dtype == torch.bool
+    assert b["action_arm"].shape == (len(ds_all), H, n_arm) and n_arm == 11
+    assert b["action_base"].shape == (len(ds_all), H, n_base) and n_base == 2
+    assert b["state"].shape == (len(ds_all), 31)
+
+    act = ds_all.unnormalize_action(b["action_arm"].numpy(), b["action_base"].numpy())
+    state = ds_all.state_normalizer.unnormalize(b["state"].numpy())
+    for i in range(len(ds_all)):
+        ep, t = int(b["episode"][i]), int(b["step"][i])
+        g = raw_a["starts"][ep] + t
+        win = _window(raw_a, ep, t)
+        n = len(win)
+        assert b["is_pad"][i].tolist() == [False] * n + [True] * (H - n)
+        np.testing.assert_allclose(act[i, :n], win, atol=2e-6)
+        np.testing.assert_allclose(state[i], raw_a["state"][g], atol=2e-6)
+        # val/all default: centre crop 128 -> 126 at (1, 1)
+        np.testing.assert_array_equal(
+            b["rgb"]["head"][i].numpy(), raw_a["head/rgb"][g, 1:127, 1:127].transpose(2, 0, 1))
+        np.testing.assert_array_equal(b["pointmap"]["head"][i].numpy(),
+                                      raw_a["head/pointmap"][g, 1:127, 1:127])
+        np.testing.assert_array_equal(b["pointmap_valid"]["head"][i].numpy(),
+                                      raw_a["head/pointmap_valid"][g, 1:127, 1:127])
+
+
+def test_padding_semantics_in_raw_space(ds_all: GeoHATDataset, raw_a: dict, emb: Embodiment) -> None:
+    idx = np.arange(len(ds_all))
+    b = ds_all.get_batch(idx)
+    pad = b["is_pad"].numpy()
+    assert pad.any() and (~pad).any()
+    act = ds_all.unnormalize_action(b["action_arm"], b["action_base"]).numpy()
+    for i in np.flatnonzero(pad.any(axis=1)):
+        win = _window(raw_a, int(b["episode"][i]), int(b["step"][i]))
+        n = len(win)
+        # absolute gripper target held at its last value, everything else "no motion"
+        np.testing.assert_allclose(act[i, n:, GRIPPER], win[-1, GRIPPER], atol=2e-6)
+        others = [d for d in range(13) if d != GRIPPER]
+        np.testing.assert_allclose(act[i, n:][:, others], 0.0, atol=2e-6)
+        np.testing.assert_allclose(act[i], emb.pad_actions(win, H), atol=2e-6)
+
+
+# -------------------------------------------------------------------------- normalization
+def test_normalizer_maps_min_max_and_round_trips(ds_all: GeoHATDataset, stores: dict) -> None:
+    stats = open_store(stores["a"]).stats()
+    norm = ds_all.action_normalizer
+    lo, hi = np.asarray(stats["action"]["min"]), np.asarray(stats["action"]["max"])
+    moving = ~norm.constant
+    np.testing.assert_allclose(norm.normalize(lo)[moving], -1.0, atol=1e-6)
+    np.testing.assert_allclose(norm.normalize(hi)[moving], 1.0, atol=1e-6)
+    sn = ds_all.state_normalizer
+    np.testing.assert_allclose(sn.normalize(np.asarray(stats["state"]["min"])), -1.0, atol=1e-6)
+    np.testing.assert_allclose(sn.normalize(np.asarray(stats["state"]["max"])), 1.0, atol=1e-6)
+
+    b = ds_all.get_batch(np.arange(len(ds_all)))
+    real = ~b["is_pad"].numpy()
+    assert np.abs(b["action_arm"].numpy()[real]).max() <= 1.0 + 1e-6
+    assert np.abs(b["state"].numpy()).max() <= 1.0 + 1e-6
+
+    x = np.random.default_rng(0).uniform(lo, hi, size=(50, 13)).astype(np.float32)
+    x[:, list(HEAD)] = 0.0
+    np.testing.assert_allclose(norm.unnormalize(norm.normalize(x)), x, atol=1e-6)
+    xt = torch.from_numpy(x)
+    np.testing.assert_allclose(norm.normalize(xt).numpy(), norm.normalize(x), atol=1e-7)
+    np.testing.assert_allclose(norm.unnormalize(norm.normalize(xt)).numpy(), x, atol=1e-6)
+
+    again = Normalizer.from_dict(json.loads(json.dumps(norm.to_dict())))
+    np.testing.assert_array_equal(again.normalize(x), norm.normalize(x))
+    assert again.names == ds_all.embodiment.action_names
+    ckpt = json.loads(json.dumps(ds_all.normalizers_dict()))
+    assert ckpt["arm_dims"] == list(range(11)) and ckpt["base_dims"] == [11, 12]
+
+
+def test_constant_dims_map_to_zero_and_back() -> None:
+    n = Normalizer([0.0, 0.25, -1.0], [2.0, 0.25, -1.0 + 1e-8])
+    x = np.array([[1.0, 0.25, -1.0], [2.0, 7.0, 3.0]], dtype=np.float32)
+    y = n.normalize(x)
+    assert np.all(np.isfinite(y))
+    np.testing.assert_array_equal(y[:, 1:], 0.0)
+    np.testing.assert_allclose(y[:, 0], [0.0, 1.0])
+    back = n.unnormalize(np.array([[0.0, 0.9, -0.3]], dtype=np.float32))
+    np.testing.assert_allclose(back[0], [1.0, 0.25, -1.0 + 5e-9], atol=1e-7)
+    assert n.constant.tolist() == [False, True, True]
+    t = n.normalize(torch.tensor([[1.0, 5.0, 5.0]]))
+    assert torch.equal(t, torch.tensor([[0.0, 0.0, 0.0]]))
+
+
+def test_constant_dims_in_dataset(ds_all: GeoHATDataset) -> None:
+    assert ds_all.action_normalizer.constant[list(HEAD)].all()
+    assert ds_all.action_normalizer.constant.sum() == len(HEAD)
+    b = ds_all.get_batch(np.arange(len(ds_all)))
+    np.testing.assert_array_equal(b["action_arm"][..., list(HEAD)].numpy(), 0.0)
+
+
+# ---------------------------------------------------------------------------------- split
+def test_split_by_episode(stores: dict) -> None:
+    tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.3, split_seed=3)
+    va = GeoHATDataset(stores["a"], split="val", val_fraction=0.3, split_seed=3)
+    tr_eps, va_eps = set(tr.episode_ids.tolist()), set(va.episode_ids.tolist())
+    assert va_eps and not tr_eps & va_eps and tr_eps | va_eps == set(range(len(LENGTHS_A)))
+    assert len(va_eps) == round(0.3 * len(LENGTHS_A))
+    # every window of an episode is on that episode's side: none is split across
+    assert set(tr.get_batch(np.arange(len(tr)))["episode"].tolist()) == tr_eps
+    assert len(tr) == sum(LENGTHS_A[e] for e in tr_eps) and len(va) == sum(LENGTHS_A[e] for e in va_eps)
+    again = GeoHATDataset(stores["a"], split="val", val_fraction=0.3, split_seed=3)
+    assert again.episode_ids.tolist() == va.episode_ids.tolist()
+    others = {tuple(GeoHATDataset(stores["a"], split="val", val_fraction=0.3, split_seed=s)
+                    .episode_ids.tolist()) for s in range(6)}
+    assert len(others) > 1  # the seed matters
+    # tiny fraction still yields one val episode; 0 yields none
+    assert GeoHATDataset(stores["b"], split="val", val_fraction=0.01).num_episodes == 1
+    assert len(GeoHATDataset(stores["b"], split="val", val_fraction=0.0)) == 0
+
+
+# ------------------------------------------------------------------------------ crops etc.
+def _find_offset(crop: np.ndarray, full: np.ndarray) -> tuple[int, int]:
+    hits = [(i, j) for i in range(3) for j in range(3)
+            if np.array_equal(full[i: i + 126, j: j + 126], crop)]
+    assert len(hits) == 1
+    return hits[0]
+
+
+def test_random_crop_train_centre_val(stores: dict, raw_a: dict) -> None:
+    tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.2)
+    assert tr.random_crop
+    idx = np.arange(len(tr))
+    b = tr.get_batch(idx)
+    offsets = []
+    for i in idx:
+        g = raw_a["starts"][int(b["episode"][i])] + int(b["step"][i])
+        off = _find_offset(b["pointmap"]["head"][i].numpy(), raw_a["head/pointmap"][g])
+        top, left = off
+        np.testing.assert_array_equal(b["pointmap_valid"]["head"][i].numpy(),
+                                      raw_a["head/pointmap_valid"][g, top: top + 126, left: left + 126])
+        np.testing.assert_array_equal(b["rgb"]["head"][i].numpy(),
+                                      raw_a["head/rgb"][g, top: top + 126, left: left + 126].transpose(2, 0, 1))
+        offsets.append(off)
+    assert len(set(offsets)) >= 5  # 9 placements, dozens of samples
+    # another epoch draws other offsets for the same samples
+    b2 = tr.get_batch(idx, epoch=1)
+    assert not torch.equal(b["pointmap"]["head"], b2["pointmap"]["head"])
+    assert torch.equal(b["action_arm"], b2["action_arm"])
+    va = GeoHATDataset(stores["a"], split="val", val_fraction=0.2)
+    assert not va.random_crop
+    bv = va.get_batch(np.arange(len(va)))
+    for i in range(len(va)):
+        g = raw_a["starts"][int(bv["episode"][i])] + int(bv["step"][i])
+        assert _find_offset(bv["pointmap"]["head"][i].numpy(), raw_a["head/pointmap"][g]) == (1, 1)
+
+
+def test_rgb_float(stores: dict, ds_all: GeoHATDataset) -> None:
+    f = GeoHATDataset(stores["a"], split="all", rgb_dtype="float32")
+    idx = np.arange(0, len(f), 7)
+    x, u = f.get_batch(idx)["rgb"]["wrist"], ds_all.get_batch(idx)["rgb"]["wrist"]
+    assert x.dtype == torch.float32 and float(x.min()) >= 0.0 and float(x.max()) <= 1.0
+    torch.testing.assert_close(x, u.float() / 255.0)
+
+
+def test_depth_perturbations(stores: dict, ds_all: GeoHATDataset) -> None:
+    idx = np.arange(0, len(ds_all), 5)
+    clean = ds_all.get_batch(idx)
+    p = GeoHATDataset(stores["a"], split="all", depth_noise_sigma_mm=100.0,
+                      depth_dropout_fraction=0.2)
+    b = p.get_batch(idx)
+    for cam in CAMERAS:
+        pm, v = b["pointmap"][cam].numpy(), b["pointmap_valid"][cam].numpy()
+        pm0, v0 = clean["pointmap"][cam].numpy(), clean["pointmap_valid"][cam].numpy()
+        assert not np.array_equal(pm, pm0)
+        np.testing.assert_array_equal(np.all(pm == 0, axis=-1), ~v)  # invalid <=> zero
+        assert not np.any(v & ~v0)  # nothing becomes valid
+        assert v.sum() < 0.85 * v0.sum()  # ~20 % of all pixels dropped
+        # noise moves points along their rays: x/z unchanged where still valid
+        both = v & v0
+        np.testing.assert_allclose(pm[..., 0][both] / pm[..., 2][both],
+                                   pm0[..., 0][both] / pm0[..., 2][both], rtol=1e-4, atol=1e-6)
+    # same sample, same corruption, in a batch or alone
+    _assert_trees_equal(_squeeze(p.get_batch(idx[3:4])), p[int(idx[3])])
+    # off by default
+    assert ds_all.depth_noise_sigma_mm == 0 and ds_all.depth_dropout_fraction == 0
+
+
+# --------------------------------------------------------------------------------- pooling
+def test_pooled_stores(stores: dict) -> None:
+    ds = GeoHATDataset([stores["a"], stores["b"]], split="all")
+    n_a = len(LENGTHS_A)
+    assert ds.num_episodes == n_a + len(LENGTHS_B) and len(ds) == sum(LENGTHS_A) + sum(LENGTHS_B)
+    b = ds.get_batch(np.arange(len(ds)))
+    assert set(b["episode"].tolist()) == set(range(n_a + len(LENGTHS_B)))
+    sa, sb = open_store(stores["a"]).stats(), open_store(stores["b"]).stats()
+    np.testing.assert_allclose(ds.action_normalizer.min,
+                               np.minimum(sa["action"]["min"], sb["action"]["min"]))
+    np.testing.assert_allclose(ds.state_normalizer.max,
+                               np.maximum(sa["state"]["max"], sb["state"]["max"]))
+    pooled = pooled_stats([stores["a"], stores["b"]])
+    np.testing.assert_allclose(pooled["action"]["max"], ds.action_normalizer.max)
+    # a window of store b's second episode is store b's data
+    path, local = ds.episode_source(n_a + 1)
+    assert path == stores["b"].resolve() and local == 1
+    sb_store = open_store(stores["b"])
+    i = int(np.flatnonzero((b["episode"] == n_a + 1).numpy() & (b["step"] == 2).numpy())[0])
+    g = sb_store.episode_starts[1] + 2
+    act = ds.unnormalize_action(b["action_arm"][i], b["action_base"][i]).numpy()
+    np.testing.assert_allclose(act, sb_store.read("action")[g: g + H], atol=2e-6)
+    np.testing.assert_array_equal(b["pointmap"]["wrist"][i].numpy(),
+                                  sb_store.read("wrist/pointmap", g, g + 1)[0, 1:127, 1:127])
+    # each store is split on its own: both contribute val episodes
+    va = GeoHATDataset([stores["a"], stores["b"]], split="val", val_fraction=0.2)
+    assert {int(ds.episode_store[e]) for e in va.episode_ids} == {0, 1}
+
+
+def test_refuses_to_pool_other_embodiments(stores: dict) -> None:
+    with pytest.raises(ValueError, match="embodiments differ") as err:
+        GeoHATDataset([stores["a"], stores["tiny"]])
+    assert str(stores["a"].resolve()) in str(err.value) and str(stores["tiny"].resolve()) in str(err.value)
+    with pytest.raises(ValueError, match="embodiments differ"):
+        pooled_stats([stores["b"], stores["tiny"]])
+
+
+def test_other_embodiment_alone(stores: dict) -> None:
+    ds = GeoHATDataset(stores["tiny"], split="all", horizon=4)
+    b = ds.get_batch(np.arange(len(ds)))
+    assert b["action_arm"].shape == (5, 4, 7) and b["action_base"].shape == (5, 4, 2)
+    assert ds.unnormalize_action(b["action_arm"], b["action_base"]).shape == (5, 4, 9)
+
+
+# ------------------------------------------------------------------------- batched access
+def _squeeze(tree: dict) -> dict:
+    return {k: _squeeze(v) if isinstance(v, dict) else v[0] for k, v in tree.items()}
+
+
+def _stack(items: list[dict]) -> dict:
+    return {k: _stack([it[k] for it in items]) if isinstance(items[0][k], dict)
+            else torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def test_get_batch_equals_stacked_getitem(stores: dict) -> None:
+    tr = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2)
+    tr.set_epoch(4)
+    idx = np.random.default_rng(1).choice(len(tr), size=12, replace=False)
+    _assert_trees_equal(tr.get_batch(idx), _stack([tr[int(i)] for i in idx]))
+    _assert_trees_equal(_squeeze(tr.get_batch([int(idx[0])])), tr[int(idx[0])])
+
+
+def _collect(loader) -> list[dict]:
+    return [b for b in loader]
+
+
+def test_dataloader_workers(stores: dict) -> None:
+    tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.2)
+    ref = _collect(make_loader(tr, 8, shuffle=True, num_workers=0, seed=5))
+    got = _collect(make_loader(tr, 8, shuffle=True, num_workers=2, seed=5))
+    assert len(ref) == len(got) == -(-len(tr) // 8)
+    for a, b in zip(ref, got, strict=True):
+        _assert_trees_equal(a, b)
+    seen = sorted(zip(torch.cat([b["episode"] for b in got]).tolist(),
+                      torch.cat([b["step"] for b in got]).tolist(), strict=True))
+    assert len(seen) == len(tr) == len(set(seen))
+    # the sampler advances the epoch: a second pass is another order and other crops
+    loader = make_loader(tr, 8, shuffle=True, num_workers=0, seed=5)
+    e0, e1 = next(iter(loader)), next(iter(loader))
+    assert not torch.equal(e0["step"], e1["step"])
+    # plain per-sample DataLoader with default collate, forked workers
+    plain = DataLoader(tr, batch_size=8, shuffle=False, num_workers=2)
+    first = next(iter(plain))
+    _assert_trees_equal(first, tr.get_batch(np.arange(8)))
+
+
+def test_mmap_cache_created_once_and_reused(stores: dict, tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    cache = tmp_path / "cache"
+    ram = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2)
+    first = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2,
+                          cache="mmap", cache_dir=cache)
+    files = sorted(cache.rglob("*.npy"))
+    assert len(files) == 2 * (2 * 3 + 2)  # 2 stores x (2 cameras x 3 arrays + state + action)
+    assert not list(cache.rglob("*.tmp-*"))
+    mtimes = {f: f.stat().st_mtime_ns for f in files}
+
+    def no_zarr(*args: object, **kwargs: object) -> None:
+        raise AssertionError("zarr data read although the cache exists")
+
+    monkeypatch.setattr(DatasetStore, "read", no_zarr)
+    second = GeoHATDataset([stores["a"], stores["b"]], split="val", val_fraction=0.2,
+                           cache="mmap", cache_dir=cache)
+    again = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2,
+                          cache="mmap", cache_dir=cache)
+    assert {f: f.stat().st_mtime_ns for f in sorted(cache.rglob("*.npy"))} == mtimes
+    assert len(second) + len(again) == sum(LENGTHS_A) + sum(LENGTHS_B)
+    idx = np.arange(len(ram))
+    _assert_trees_equal(again.get_batch(idx), ram.get_batch(idx))
+    _assert_trees_equal(first.get_batch(idx), ram.get_batch(idx))
+    # workers get file names, not the data
+    assert len(pickle.dumps(again)) < 200_000 < len(pickle.dumps(ram))
+    _assert_trees_equal(pickle.loads(pickle.dumps(again)).get_batch(idx[:5]),
+                        ram.get_batch(idx[:5]))
+
+
+def test_mmap_cache_key_follows_commits(tmp_path: Path, emb: Embodiment) -> None:
+    path = _write(tmp_path / "grow.zarr", emb, (4, 5), 30)
+    cache = tmp_path / "cache"
+    GeoHATDataset(path, split="all", cache="mmap", cache_dir=cache, cameras=["head"])
+    assert len([d for d in cache.iterdir() if d.is_dir()]) == 1
+    with EpisodeWriter(path) as w:
+        w.append(synthetic_episode(emb, 3, seed=99))
+    ds = GeoHATDataset(path, split="all", cache="mmap", cache_dir=cache, cameras=["head"])
+    assert len(ds) == 12 and len([d for d in cache.iterdir() if d.is_dir()]) == 2
+    assert ds.cameras == ["head"] and set(ds.get_batch([0])["rgb"]) == {"head"}
+
+
+@pytest.mark.parametrize("cache", ["mmap", "ram"])
+def test_spawn_workers(stores: dict, tmp_path: Path, cache: str) -> None:
+    ds = GeoHATDataset(stores["b"], split="train", val_fraction=0.3, cache=cache,
+                       cache_dir=tmp_path / "c")
+    ref = _collect(make_loader(ds, 16, shuffle=True, num_workers=0))
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    got = _collect(make_loader(ds, 16, shuffle=True, num_workers=1,
+                               multiprocessing_context="spawn"))
+    assert len(ref) == len(got) > 0
+    for a, b in zip(ref, got, strict=True):
+        _assert_trees_equal(a, b)
+
+
+def test_bad_arguments(stores: dict) -> None:
+    with pytest.raises(ValueError, match="split"):
+        GeoHATDataset(stores["a"], split="test")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="camera"):
+        GeoHATDataset(stores["a"], cameras=["left"])
+    with pytest.raises(ValueError, match="crop_size"):
+        GeoHATDataset(stores["a"], crop_size=130)
+    ds = GeoHATDataset(stores["b"], split="all")
+    with pytest.raises(IndexError):
+        ds.get_batch([len(ds)])
