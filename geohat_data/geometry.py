@@ -379,17 +379,6 @@ def crop(
             has >= 3 dims and its last axis has 1, 3 or 4 entries (so pass it explicitly for a
             (B, H, W) stack whose W is 1, 3 or 4).
     """
-    return _crop_view(array, top, left, size, channels=channels)
-
-
-def _crop_view(
-    array: Array,
-    top: int,
-    left: int,
-    size: int | Sequence[int],
-    *,
-    channels: bool | None = None,
-) -> Array:
     h, w = _pair(size)
     if channels is None:
         channels = array.ndim >= 3 and array.shape[-1] in (1, 3, 4)
@@ -400,6 +389,9 @@ def _crop_view(
     if channels:
         return array[..., top : top + h, left : left + w, :]
     return array[..., top : top + h, left : left + w]
+
+
+_crop = crop  # patch_statistics has a `crop` argument that shadows the function
 
 
 def _resolve_crop(crop_arg: object, H: int, W: int) -> tuple[int, int, int, int] | None:
@@ -446,8 +438,8 @@ def patch_statistics(
     box = _resolve_crop(crop, H, W)
     if box is not None:
         t, left, h, w = box
-        pointmap = _crop_view(pointmap, t, left, (h, w), channels=True)
-        valid = _crop_view(valid, t, left, (h, w), channels=False)
+        pointmap = _crop(pointmap, t, left, (h, w), channels=True)
+        valid = _crop(valid, t, left, (h, w), channels=False)
         H, W = h, w
     p = patch_size
     if H % p or W % p:

@@ -60,29 +60,19 @@ def array_specs(
     action_dim: int,
 ) -> dict[str, ArraySpec]:
     """All arrays a store with these cameras and dimensions holds, keyed by path under data/."""
+    def spec_of(key: str, spec: dict[str, Any], sizes: dict[str, int]) -> ArraySpec:
+        shape = _resolve_shape(spec["step_shape"], sizes, key)
+        return ArraySpec(
+            key, spec["dtype"], shape, spec["chunk_steps"], spec.get("shard_steps"), spec["codec"]
+        )
+
     specs: dict[str, ArraySpec] = {}
     for cam, cam_info in cameras.items():
         sizes = {"{H}": int(cam_info["height"]), "{W}": int(cam_info["width"])}
         for name, spec in layout["camera_arrays"].items():
-            key = f"{cam}/{name}"
-            specs[key] = ArraySpec(
-                key,
-                spec["dtype"],
-                _resolve_shape(spec["step_shape"], sizes, key),
-                spec["chunk_steps"],
-                spec.get("shard_steps"),
-                spec["codec"],
-            )
-    sizes = {"{S}": state_dim, "{A}": action_dim}
+            specs[f"{cam}/{name}"] = spec_of(f"{cam}/{name}", spec, sizes)
     for name, spec in layout["step_arrays"].items():
-        specs[name] = ArraySpec(
-            name,
-            spec["dtype"],
-            _resolve_shape(spec["step_shape"], sizes, name),
-            spec["chunk_steps"],
-            spec.get("shard_steps"),
-            spec["codec"],
-        )
+        specs[name] = spec_of(name, spec, {"{S}": state_dim, "{A}": action_dim})
     return specs
 
 
