@@ -91,5 +91,11 @@ class Embodiment:
             pad[:, self.hold_mask] = actions[-1, self.hold_mask]
         return np.concatenate([actions, pad], axis=0)
 
+    def with_state_names(self, names: list[str]) -> Embodiment:
+        """The same embodiment describing a state of these dims (e.g. with privileged extras)."""
+        if list(names) == self.state_names:
+            return self
+        return Embodiment({**self.spec, "state": {**self.spec["state"], "names": list(names)}})
+
     def to_attrs(self) -> dict[str, Any]:
         return dict(self.spec)

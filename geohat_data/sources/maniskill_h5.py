@@ -374,10 +374,7 @@ class H5EpisodeStream:
 
     def dataset_embodiment(self) -> Embodiment:
         """The configured embodiment with this stream's state names (extras appended)."""
-        spec = dict(self.embodiment.spec)
-        if self.state_names != self.embodiment.state_names:
-            spec["state"] = {**spec["state"], "names": list(self.state_names)}
-        return Embodiment(spec)
+        return self.embodiment.with_state_names(self.state_names)
 
     def _where(self, key: str, rel: str = "") -> str:
         return f"{self.path}: {key}/{rel}" if rel else f"{self.path}: {key}"

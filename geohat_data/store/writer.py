@@ -21,6 +21,7 @@ import numpy as np
 import zarr
 
 from geohat_data import __version__
+from geohat_data.config import validate_against
 from geohat_data.embodiment import Embodiment
 from geohat_data.episode import Episode
 from geohat_data.store.layout import (
@@ -64,7 +65,7 @@ class EpisodeWriter:
         task: str | None = None,
         source: str | None = None,
         attrs: dict[str, Any] | None = None,
-        layout: str = DEFAULT_LAYOUT,
+        layout: str | dict[str, Any] = DEFAULT_LAYOUT,
         pointmap_scale: float = POINTMAP_SCALE,
         max_depth_m: float = MAX_DEPTH_M,
     ) -> None:
@@ -101,11 +102,15 @@ class EpisodeWriter:
         task: str,
         source: str,
         attrs: dict[str, Any],
-        layout_name: str,
+        layout_name: str | dict[str, Any],
         scale: float,
         max_depth_m: float,
     ) -> None:
-        layout = load_layout(layout_name)
+        if isinstance(layout_name, dict):  # e.g. copied from another store's attributes
+            validate_against(layout_name, "layout", f"layout '{layout_name.get('name', '?')}'")
+            layout = layout_name
+        else:
+            layout = load_layout(layout_name)
         # "a", not "w": "w" would wipe the directory, lock file included (no zarr.json is here).
         root = zarr.open_group(str(self.path), mode="a", zarr_format=3)
         root.attrs.update(
@@ -379,6 +384,13 @@ class EpisodeWriter:
         stats = dataset_stats(self._state, self._action, self._acc, self.num_episodes)
         self.root.attrs["stats"] = stats
         self.attrs["stats"] = stats
+
+    def set_attr(self, key: str, value: Any) -> None:
+        """Set a root attribute (e.g. a collector's progress record); one atomic metadata write."""
+        if key in ("geohat_format", "embodiment", "cameras", "stats", "pointmap"):
+            raise ValueError(f"root attribute '{key}' is managed by the writer")
+        self.root.attrs[key] = json.loads(json.dumps(value, default=_json_default))
+        self.attrs[key] = self.root.attrs[key]
 
     def close(self) -> None:
         self._lock.release()

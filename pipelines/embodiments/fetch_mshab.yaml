@@ -1,7 +1,9 @@
 # Fetch as MS-HAB drives it: pd_joint_delta_pos, 13-dim normalized actions, 31-dim proprio.
 # Order of qpos/qvel is ManiSkill's Fetch joint order with the three virtual base joints removed.
 name: fetch_mshab
-control_hz: 30
+# ManiSkill's default control frequency (SimConfig.control_freq), which MS-HAB keeps; every
+# collected episode also records its env's own control_freq_hz.
+control_hz: 20
 state:
   names: [
     qpos_torso_lift, qpos_head_pan, qpos_shoulder_pan, qpos_head_tilt, qpos_shoulder_lift,

@@ -1,0 +1,1 @@
+"""Simulated sources: task definitions, built-in scenes, experts and the collector."""

@@ -1,0 +1,1 @@
+"""Built-in offline ManiSkill scenes with the MS-HAB subtask interface."""

@@ -1,0 +1,28 @@
+"""Experts: a batch of raw env observations in, a batch of 13-dim actions out."""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import Any
+
+from geohat_data.sources.sim.experts.base import Expert
+
+# expert type (as declared in pipelines/tasks) -> "module:factory"; each factory takes the
+# expert spec dict and returns an Expert. Imported lazily: torch/SB3 load only when used.
+EXPERT_FACTORIES = {
+    "scripted": "geohat_data.sources.sim.experts.scripted:make_scripted_expert",
+    "mshab_ppo": "geohat_data.sources.sim.experts.mshab:expert_from_spec",
+    "mshab_sac": "geohat_data.sources.sim.experts.mshab:expert_from_spec",
+    "sb3_ppo": "geohat_data.sources.sim.experts.sb3:expert_from_spec",
+    "sb3_sac": "geohat_data.sources.sim.experts.sb3:expert_from_spec",
+    "random": "geohat_data.sources.sim.experts.random_walk:expert_from_spec",
+}
+
+
+def make_expert(spec: dict[str, Any]) -> Expert:
+    """Build the expert a task declares (`spec["type"]` picks the factory)."""
+    kind = spec.get("type")
+    if kind not in EXPERT_FACTORIES:
+        raise ValueError(f"unknown expert type '{kind}' (known: {sorted(EXPERT_FACTORIES)})")
+    module, _, func = EXPERT_FACTORIES[kind].partition(":")
+    return getattr(import_module(module), func)(spec)
