@@ -213,5 +213,67 @@ def demo(out_dir: Path, episodes: int, steps: int, seed: int) -> None:
     sys.exit(0 if result.ok else 1)
 
 
+@main.command()
+@click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--episode", "-e", type=int, default=0, show_default=True, help="Episode index.")
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=Path("views"),
+    show_default=True,
+    help="Folder for the MP4 and the PNG.",
+)
+@click.option("--fps", type=int, default=None, help="Video frame rate (default: the control rate).")
+@click.option(
+    "--sheet-steps",
+    type=int,
+    default=8,
+    show_default=True,
+    help="Steps shown in the contact sheet.",
+)
+def view(path: Path, episode: int, out_dir: Path, fps: int | None, sheet_steps: int) -> None:
+    """Render episode N of the dataset at PATH: an MP4 of both cameras (RGB and coloured
+    PointMap depth) and a PNG contact sheet (RGB, depth, validity, action dims over time)."""
+    from geohat_data.store.reader import StoreError
+    from geohat_data.view import render_episode
+
+    try:
+        out = render_episode(path, episode, out_dir, fps=fps, sheet_steps=sheet_steps)
+    except (StoreError, IndexError) as exc:
+        _fail(str(exc))
+    click.echo(f"video: {out['video']}\ncontact sheet: {out['sheet']}")
+
+
+@main.command()
+@click.argument(
+    "inputs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=Path)
+)
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Merged dataset (created, or appended to).",
+)
+@click.option(
+    "--task", default=None, help="Task name of the merged dataset (needed when inputs differ)."
+)
+def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
+    """Merge datasets (e.g. the shards of one collection) into OUT: episodes renumbered,
+    statistics recomputed, duplicates skipped; refuses stores whose layouts differ."""
+    from geohat_data.store.lock import StoreLockedError
+    from geohat_data.store.merge import MergeError, merge_stores
+    from geohat_data.store.reader import StoreError
+
+    try:
+        report = merge_stores(list(inputs), out, task=task)
+    except (MergeError, StoreError, StoreLockedError) as exc:
+        _fail(str(exc))
+    click.echo(report.summary())
+
+
 if __name__ == "__main__":
     main()

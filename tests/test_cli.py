@@ -19,7 +19,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "geohat_data.cli", *args], capture_output=True, text=True, cwd=REPO)
 
 
-@pytest.mark.parametrize("command", [[], ["info"], ["validate"], ["convert"], ["demo"]])
+@pytest.mark.parametrize(
+    "command", [[], ["info"], ["validate"], ["convert"], ["demo"], ["view"], ["merge"]]
+)
 def test_every_command_has_help(command: list[str]) -> None:
     result = CliRunner().invoke(main, [*command, "--help"])
     assert result.exit_code == 0, result.output
