@@ -1,0 +1,60 @@
+# Built-in offline scenes (geohat_data.sources.sim.envs, no downloads) with scripted privileged
+# experts (geohat_data.sources.sim.experts.scripted). They stand in for the MS-HAB subtasks on a
+# machine without MS-HAB, its assets or a GPU. Schema: schemas/task.schema.json.
+family: builtin
+description: "Offline Fetch scenes: pick / place a cube on a table, open / close a cabinet drawer."
+
+defaults:
+  kind: builtin
+  env_module: geohat_data.sources.sim.envs
+  env_kwargs:
+    robot_uids: fetch
+    control_mode: pd_joint_delta_pos
+    obs_mode: rgbd
+    sim_backend: cpu
+  # The CLI's --episodes overrides this.
+  trajectories: 1000
+  # More room than the envs' registered 200: a prototype's scripted drawer opening took ~205
+  # steps (REFERENCE.md 3b). Episodes are cut at the first success anyway.
+  max_steps: 300
+  truncate_at_success: true
+  seed: 0
+  episode_filter: {type: success}
+  state:
+    terms: [qpos, qvel, tcp_pose_wrt_base]
+    privileged_extras: []
+  # One env per process on CPU (lavapipe rendering): one per core, LP_NUM_THREADS=1.
+  num_envs: {cpu: 2}
+  cameras: {fetch_head: head, fetch_hand: wrist}
+  # The scripted experts point the head at the work area: keep their head actions.
+  zero_head_actions: false
+  embodiment: fetch_mshab
+
+subtask_defaults:
+  place:
+    # As MS-HAB's place: the goal is not visible, so its position (and the object's pose) join
+    # the state: 31 + 7 + 3 = 41 dims.
+    state:
+      privileged_extras: [obj_pose_wrt_base, goal_pos_wrt_base]
+
+tasks:
+  - name: builtin_pick_cube
+    env_id: GeoHAT-PickCube-v0
+    subtask: pick
+    target: cube
+    expert: {type: scripted, name: pick_cube}
+  - name: builtin_place_cube
+    env_id: GeoHAT-PlaceCube-v0
+    subtask: place
+    target: cube
+    expert: {type: scripted, name: place_cube}
+  - name: builtin_open_drawer
+    env_id: GeoHAT-OpenDrawer-v0
+    subtask: open
+    target: drawer
+    expert: {type: scripted, name: open_drawer}
+  - name: builtin_close_drawer
+    env_id: GeoHAT-CloseDrawer-v0
+    subtask: close
+    target: drawer
+    expert: {type: scripted, name: close_drawer}
