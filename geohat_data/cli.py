@@ -214,6 +214,197 @@ def demo(out_dir: Path, episodes: int, steps: int, seed: int) -> None:
 
 
 @main.command()
+@click.option("--json", "as_json", is_flag=True, help="Print the merged task definitions as JSON.")
+def tasks(as_json: bool) -> None:
+    """List the declared tasks (pipelines/tasks/*.yaml plus folders on $GEOHAT_TASKS_PATH) and
+    pooled task sets."""
+    from geohat_data.config import ConfigError
+    from geohat_data.sources.sim.tasks import format_task_table, load_catalog
+
+    try:
+        catalog = load_catalog()
+    except ConfigError as exc:
+        _fail(str(exc))
+    if as_json:
+        click.echo(json.dumps({name: t.to_dict() for name, t in catalog.tasks.items()}, indent=2))
+    else:
+        click.echo(format_task_table(catalog.tasks, catalog.pools))
+
+
+@main.command()
+@click.option("--task", "task_name", required=True, help="A task or pool from `geohat-data tasks`.")
+@click.option(
+    "--episodes",
+    type=int,
+    default=None,
+    help="Successful episodes wanted (default: the task's `trajectories`, 1000).",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Dataset to write (default: data/<task>.zarr; a pool writes one per task into "
+    "this folder). Rerunning resumes.",
+)
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    help="Parallel single-env worker processes on CPU (default: the task's num_envs.cpu, "
+    "at most the core count); 0 runs in this process over --num-envs envs (GPU sim).",
+)
+@click.option(
+    "--num-envs",
+    type=int,
+    default=None,
+    help="Envs batched in one process when --workers 0 (default: the task's for the backend).",
+)
+@click.option("--shard", type=int, default=0, show_default=True, help="This machine's shard index.")
+@click.option(
+    "--num-shards",
+    type=int,
+    default=1,
+    show_default=True,
+    help="Number of shards: shard i takes seeds seed_start + i + k * num_shards.",
+)
+@click.option("--seed-start", type=int, default=None, help="First seed (default: the task's seed).")
+@click.option("--max-attempts", type=int, default=None, help="Stop after this many attempts.")
+@click.option(
+    "--sim-backend",
+    type=click.Choice(["cpu", "gpu"]),
+    default=None,
+    help="Override the task's simulation backend.",
+)
+@click.option(
+    "--asset-dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="ManiSkill asset folder (default: $MS_ASSET_DIR/data or ~/.maniskill/data).",
+)
+@click.option(
+    "--checkpoints",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="MS-HAB checkpoint root (default: $GEOHAT_MSHAB_CHECKPOINTS, "
+    "<asset-dir>/mshab_checkpoints or ./mshab_checkpoints).",
+)
+@click.option(
+    "--expert-checkpoint",
+    type=click.Path(exists=True, path_type=Path),
+    default=None,
+    help="Use this expert checkpoint instead of the task's (e.g. an SB3 .zip).",
+)
+@click.option(
+    "--expert-type",
+    type=click.Choice(["sb3_ppo", "sb3_sac", "mshab_ppo", "mshab_sac"]),
+    default=None,
+    help="Type of --expert-checkpoint (default: the task's expert type).",
+)
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def collect(
+    task_name: str,
+    episodes: int | None,
+    out: Path | None,
+    workers: int | None,
+    num_envs: int | None,
+    shard: int,
+    num_shards: int,
+    seed_start: int | None,
+    max_attempts: int | None,
+    sim_backend: str | None,
+    asset_dir: Path | None,
+    checkpoints: Path | None,
+    expert_checkpoint: Path | None,
+    expert_type: str | None,
+    no_progress: bool,
+) -> None:
+    """Roll out the task's expert, keep successful episodes truncated at their first success, and
+    write them (RGB, PointMaps, state, executed actions) to a dataset. Resumable: rerun the same
+    command after a crash, Ctrl-C or kill and it continues with untried seeds."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    from geohat_data.config import ConfigError
+    from geohat_data.sources.sim.collector import CollectionMismatchError, rollout_spec_for_task
+    from geohat_data.sources.sim.collector import collect as run_collect
+    from geohat_data.sources.sim.tasks import load_catalog
+    from geohat_data.store.lock import StoreLockedError
+    from geohat_data.store.reader import StoreError
+
+    try:
+        catalog = load_catalog()
+        task_list = catalog.expand(task_name)
+    except (ConfigError, KeyError, ValueError) as exc:
+        _fail(str(exc).strip("'\""))
+    pooled = len(task_list) > 1
+    for task in task_list:
+        if task.kind == "mshab":
+            from geohat_data.sources.sim.mshab_env import MSHABRequirementsError, require_mshab
+
+            try:
+                require_mshab(
+                    task,
+                    asset_dir=asset_dir,
+                    checkpoint_root=checkpoints,
+                    sim_backend=sim_backend or task.sim_backend,
+                )
+            except MSHABRequirementsError as exc:
+                _fail(str(exc))
+    failed = 0
+    for task in task_list:
+        if expert_type is not None:
+            task = task.replace(expert={"type": expert_type, "checkpoint": str(expert_checkpoint)})
+        spec = rollout_spec_for_task(
+            task,
+            asset_dir=asset_dir,
+            checkpoint_root=checkpoints,
+            expert_checkpoint=expert_checkpoint,
+            sim_backend=sim_backend,
+        )
+        if out is None:
+            target = Path("data") / f"{task.name}.zarr"
+        else:
+            target = out / f"{task.name}.zarr" if pooled else out
+        backend = sim_backend or task.sim_backend
+        n_workers = (
+            workers if workers is not None else min(task.num_envs("cpu"), os.cpu_count() or 1)
+        )
+        batch = (
+            num_envs if num_envs is not None else (task.num_envs(backend) if n_workers == 0 else 1)
+        )
+        try:
+            report = run_collect(
+                spec,
+                target,
+                episodes=episodes or task.trajectories,
+                workers=n_workers,
+                num_envs=batch,
+                seed_start=task.seed if seed_start is None else seed_start,
+                shard=shard,
+                num_shards=num_shards,
+                max_attempts=max_attempts,
+                progress=not no_progress,
+            )
+        except KeyboardInterrupt:
+            click.echo(
+                f"\ninterrupted: {target} holds only whole episodes; rerun to resume", err=True
+            )
+            sys.exit(130)
+        except (
+            CollectionMismatchError,
+            StoreError,
+            StoreLockedError,
+            ValueError,
+            RuntimeError,
+        ) as exc:
+            click.echo(f"error: {task.name}: {exc}", err=True)
+            failed += 1
+            continue
+        click.echo(report.summary())
+    sys.exit(1 if failed else 0)
+
+
+@main.command()
 @click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--episode", "-e", type=int, default=0, show_default=True, help="Episode index.")
 @click.option(

@@ -436,7 +436,7 @@ class MSHABEnvs:
         self.venv.close()
 
 
-def make_mshab_env(
+def make_mshab_base_env(
     task: TaskSpec,
     *,
     num_envs: int | None = None,
@@ -444,12 +444,13 @@ def make_mshab_env(
     checkpoint_root: str | Path | None = None,
     sim_backend: str | None = None,
     check: bool = True,
-) -> MSHABEnvs:
-    """Build `task`'s envs the way MS-HAB's gen_data.py does (see the module docstring).
+) -> tuple[gym.Env, TaskPaths, dict[str, Any], int, str]:
+    """`gym.make` of `task`'s MS-HAB env with gen_data.py's arguments and no MS-HAB wrappers:
+    raw observations, as the recorder sees them (the collector's MSHABExpert stacks frames and
+    assembles the 42-dim state itself). Returns (env, paths, recorded kwargs, num_envs, backend).
 
     Runs `check_mshab_requirements` first (`check=False` skips it, e.g. when the caller just
-    did) and raises MSHABRequirementsError before anything is built. `num_envs` defaults to the
-    task's for the sim backend; `sim_backend` overrides the task's (gpu)."""
+    did) and raises MSHABRequirementsError before anything is built."""
     backend = sim_backend or task.sim_backend
     if check:
         paths = require_mshab(
@@ -458,13 +459,10 @@ def make_mshab_env(
     else:
         paths = resolve_paths(task, asset_dir=asset_dir, checkpoint_root=checkpoint_root)
     n = int(num_envs) if num_envs is not None else task.num_envs(backend)
-    wrappers = task.wrappers
 
     # MS-HAB API (unverified): module paths and signatures as in mshab/envs/make.py @111b440.
     importlib.import_module(task.env_module)  # registers the envs
-    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
     from mshab.envs.planner import plan_data_from_file
-    from mshab.envs.wrappers import FetchActionWrapper, FetchDepthObservationWrapper, FrameStack
 
     plan_data = plan_data_from_file(str(paths.task_plan))
     kwargs = task.env_kwargs
@@ -477,7 +475,46 @@ def make_mshab_env(
         scene_builder_cls=plan_data.dataset,
         spawn_data_fp=str(paths.spawn_data),
     )
-    env = gym.make(task.env_id, **kwargs)
+    return gym.make(task.env_id, **kwargs), paths, recorded_kwargs, n, backend
+
+
+def make_collect_env(spec: Any, num_envs: int) -> gym.Env:
+    """The collector's env factory for MS-HAB tasks (`RolloutSpec.env_factory`)."""
+    task = TaskSpec.from_dict(spec.env_factory_args["task"])
+    env, *_ = make_mshab_base_env(
+        task,
+        num_envs=num_envs,
+        asset_dir=spec.env_factory_args.get("asset_dir"),
+        checkpoint_root=spec.env_factory_args.get("checkpoint_root"),
+        sim_backend=spec.env_factory_args.get("sim_backend"),
+    )
+    return env
+
+
+def make_mshab_env(
+    task: TaskSpec,
+    *,
+    num_envs: int | None = None,
+    asset_dir: str | Path | None = None,
+    checkpoint_root: str | Path | None = None,
+    sim_backend: str | None = None,
+    check: bool = True,
+) -> MSHABEnvs:
+    """Build `task`'s envs the way MS-HAB's gen_data.py does (see the module docstring), with
+    MS-HAB's own wrapper stack on top of `make_mshab_base_env`. `num_envs` defaults to the
+    task's for the sim backend; `sim_backend` overrides the task's (gpu)."""
+    env, paths, recorded_kwargs, n, backend = make_mshab_base_env(
+        task,
+        num_envs=num_envs,
+        asset_dir=asset_dir,
+        checkpoint_root=checkpoint_root,
+        sim_backend=sim_backend,
+        check=check,
+    )
+    wrappers = task.wrappers
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+    from mshab.envs.wrappers import FetchActionWrapper, FetchDepthObservationWrapper, FrameStack
+
     tap = RawObservationTap(env)
     wrapped: gym.Env = FetchDepthObservationWrapper(
         tap, cat_state=wrappers["cat_state"], cat_pixels=wrappers["cat_pixels"]
