@@ -369,9 +369,14 @@ def collect(
         n_workers = (
             workers if workers is not None else min(task.num_envs("cpu"), os.cpu_count() or 1)
         )
-        batch = (
-            num_envs if num_envs is not None else (task.num_envs(backend) if n_workers == 0 else 1)
-        )
+        # ManiSkill's CPU sim holds one env per process: batching is the GPU path only.
+        cpu_sim = backend in ("cpu", "physx_cpu")
+        if num_envs is not None and num_envs > 1 and (cpu_sim or n_workers > 0):
+            _fail(
+                f"--num-envs {num_envs} batches envs in one process, which needs the GPU sim "
+                "(--sim-backend gpu) and --workers 0; on CPU use --workers N instead"
+            )
+        batch = num_envs or (task.num_envs(backend) if n_workers == 0 and not cpu_sim else 1)
         try:
             report = run_collect(
                 spec,
@@ -435,6 +440,66 @@ def view(path: Path, episode: int, out_dir: Path, fps: int | None, sheet_steps: 
     except (StoreError, IndexError) as exc:
         _fail(str(exc))
     click.echo(f"video: {out['video']}\ncontact sheet: {out['sheet']}")
+
+
+@main.command("train-expert")
+@click.option("--task", "task_name", required=True, help="A task from `geohat-data tasks`.")
+@click.option("--algo", type=click.Choice(["ppo", "sac"]), default="ppo", show_default=True)
+@click.option("--steps", type=int, required=True, help="Environment steps to train for.")
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Model path (.zip; a .json with the exact command and results goes beside it).",
+)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--n-envs", type=int, default=1, show_default=True, help="Parallel training envs.")
+@click.option(
+    "--eval-episodes",
+    type=int,
+    default=10,
+    show_default=True,
+    help="Episodes on unseen seeds to measure the success rate after training.",
+)
+def train_expert_cmd(
+    task_name: str, algo: str, steps: int, out: Path, seed: int, n_envs: int, eval_episodes: int
+) -> None:
+    """Train a Stable-Baselines3 expert on a registered task with state observations, so new
+    tasks get experts (`collect --expert-checkpoint OUT.zip --expert-type sb3_ppo`)."""
+    from geohat_data.config import ConfigError
+    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sources.sim.train_expert import train_expert
+
+    try:
+        task = get_task(task_name)
+    except (ConfigError, KeyError, ValueError) as exc:
+        _fail(str(exc).strip("'\""))
+    if task.kind == "mshab":
+        from geohat_data.sources.sim.mshab_env import MSHABRequirementsError, require_mshab
+
+        try:
+            require_mshab(task, sim_backend=task.sim_backend)
+        except MSHABRequirementsError as exc:
+            _fail(str(exc))
+    path = train_expert(
+        task.env_id,
+        out,
+        algo=algo,
+        total_steps=steps,
+        seed=seed,
+        env_kwargs=task.env_kwargs,
+        n_envs=n_envs,
+        eval_episodes=eval_episodes,
+        setup_modules=(task.env_module,),
+    )
+    sidecar = json.loads(path.with_suffix(".json").read_text())
+    rate = sidecar.get("success_rate")
+    click.echo(
+        f"saved {path} (+ {path.with_suffix('.json').name}); success rate over "
+        f"{eval_episodes} unseen seeds: {rate}"
+    )
 
 
 @main.command()

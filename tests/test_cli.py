@@ -16,11 +16,25 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "geohat_data.cli", *args], capture_output=True, text=True, cwd=REPO)
+    return subprocess.run(
+        [sys.executable, "-m", "geohat_data.cli", *args], capture_output=True, text=True, cwd=REPO
+    )
 
 
 @pytest.mark.parametrize(
-    "command", [[], ["info"], ["validate"], ["convert"], ["demo"], ["view"], ["merge"]]
+    "command",
+    [
+        [],
+        ["info"],
+        ["validate"],
+        ["convert"],
+        ["demo"],
+        ["view"],
+        ["merge"],
+        ["tasks"],
+        ["collect"],
+        ["train-expert"],
+    ],
 )
 def test_every_command_has_help(command: list[str]) -> None:
     result = CliRunner().invoke(main, [*command, "--help"])
@@ -30,13 +44,38 @@ def test_every_command_has_help(command: list[str]) -> None:
 
 def test_convert_cli_end_to_end_and_resume(maniskill_recording: Path, tmp_path: Path) -> None:
     out = tmp_path / "demo.zarr"
-    first = _cli("convert", str(maniskill_recording), "-o", str(out), "--keep-failed", "--no-progress", "--task", "demo")
+    first = _cli(
+        "convert",
+        str(maniskill_recording),
+        "-o",
+        str(out),
+        "--keep-failed",
+        "--no-progress",
+        "--task",
+        "demo",
+    )
     assert first.returncode == 0, first.stderr
     info = json.loads(_cli("info", str(out), "--json").stdout)
-    assert info["episodes"] == 3 and info["task"] == "demo" and info["action_dim"] == 13 and info["state_dim"] == 31
-    again = _cli("convert", str(maniskill_recording), "-o", str(out), "--keep-failed", "--no-progress", "--task", "demo")
+    assert (
+        info["episodes"] == 3
+        and info["task"] == "demo"
+        and info["action_dim"] == 13
+        and info["state_dim"] == 31
+    )
+    again = _cli(
+        "convert",
+        str(maniskill_recording),
+        "-o",
+        str(out),
+        "--keep-failed",
+        "--no-progress",
+        "--task",
+        "demo",
+    )
     assert again.returncode == 0, again.stderr
-    assert json.loads(_cli("info", str(out), "--json").stdout)["episodes"] == 3  # nothing converted twice
+    assert (
+        json.loads(_cli("info", str(out), "--json").stdout)["episodes"] == 3
+    )  # nothing converted twice
     assert _cli("validate", str(out)).returncode == 0
 
 

@@ -14,9 +14,9 @@ defaults:
     sim_backend: cpu
   # The CLI's --episodes overrides this.
   trajectories: 1000
-  # More room than the envs' registered 200: a prototype's scripted drawer opening took ~205
-  # steps (REFERENCE.md 3b). Episodes are cut at the first success anyway.
-  max_steps: 300
+  # As MS-HAB's subtasks. The scripted experts succeed in 90-146 steps (bench/bench_experts.py);
+  # episodes are cut at the first success anyway.
+  max_steps: 200
   truncate_at_success: true
   seed: 0
   episode_filter: {type: success}

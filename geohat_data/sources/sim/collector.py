@@ -324,6 +324,8 @@ class CollectReport:
     failures: int = 0
     env_steps: int = 0
     wall_s: float = 0.0
+    # Successful episodes handed to the writer (committed or about to be).
+    accepted: int = 0
     expert: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -341,6 +343,48 @@ class CollectReport:
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "success_rate": self.success_rate}
+
+
+class _CommitThread:
+    """Runs `commit(job)` for each `put(job)` in order on one background thread. An error there
+    is raised in the caller at the next `put` or at `close`, which waits for every job."""
+
+    def __init__(self, commit: Callable[[Any], None]) -> None:
+        import threading
+
+        self._commit = commit
+        self._jobs: queue.Queue[Any] = queue.Queue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="episode-commit", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is _STOP:
+                return
+            if self._error is None:
+                try:
+                    self._commit(job)
+                except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+                    self._error = exc
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def put(self, job: Any) -> None:
+        self._raise()
+        self._jobs.put(job)
+
+    def close(self) -> None:
+        self._jobs.put(_STOP)
+        self._thread.join()
+        self._raise()
+
+
+_STOP = object()
 
 
 class CollectionMismatchError(ValueError):
@@ -420,17 +464,25 @@ def collect(
             dynamic_ncols=True,
         )
 
-        def save_progress() -> None:
-            writer.set_attr(
-                "collection",
-                {**record, "failed_seeds": failed, **history, "expert_description": report.expert},
-            )
-
-        def handle(result: RolloutResult) -> None:
+        def account(result: RolloutResult) -> None:
+            """Bookkeeping in the rollout thread, so seed scheduling sees it at once; the
+            episode itself is written by the commit thread."""
             report.attempts += 1
             history["attempts"] += 1
             report.env_steps += result.steps
-            if result.success and report.committed < episodes:
+            keep = result.success and report.accepted < episodes
+            if keep:
+                report.accepted += 1
+            elif not result.success:
+                report.failures += 1
+                history["failures"] += 1
+                failed.append(result.seed)
+            progress = {**record, "failed_seeds": list(failed), **history}
+            committer.put((result if keep else None, progress))
+
+        def commit(job: tuple[RolloutResult | None, dict[str, Any]]) -> None:
+            result, progress = job
+            if result is not None:
                 ep = result.episode
                 ep.meta.update(
                     {
@@ -447,36 +499,43 @@ def collect(
                 report.committed += 1
                 report.added += 1
                 bar.update(1)
-            elif not result.success:
-                report.failures += 1
-                history["failures"] += 1
-                failed.append(result.seed)
-            save_progress()
+            writer.set_attr("collection", {**progress, "expert_description": report.expert})
             elapsed = time.perf_counter() - t_start
+            attempts = progress["attempts"] - history_start
+            failures = progress["failures"] - failures_start
             bar.set_postfix(
-                attempts=report.attempts,
-                success=f"{100 * (report.attempts - report.failures) / report.attempts:.0f}%",
+                attempts=attempts,
+                success=f"{100 * (attempts - failures) / max(attempts, 1):.0f}%",
                 steps_s=f"{report.env_steps / max(elapsed, 1e-9):.1f}",
             )
 
         def want_more() -> bool:
-            return report.committed < episodes and (
+            return report.accepted < episodes and (
                 max_attempts is None or report.attempts < max_attempts
             )
 
+        history_start, failures_start = history["attempts"], history["failures"]
+        report.accepted = report.committed
+        # Compression and the zarr writes of one episode overlap the rollouts of the next.
+        committer = _CommitThread(commit)
         try:
             if report.committed >= episodes:
                 pass
             elif workers <= 0:
                 report.expert = _collect_in_process(
-                    spec, num_envs, seeds, handle, want_more, report
+                    spec, num_envs, seeds, account, want_more, report
                 )
             else:
                 report.expert = _collect_with_workers(
-                    spec, workers, seeds, handle, want_more, report
+                    spec, workers, seeds, account, want_more, report
                 )
         finally:
-            bar.close()
+            # Finished episodes are committed even on Ctrl-C; only a kill loses them (they were
+            # never committed, so a rerun simply rolls those seeds out again).
+            try:
+                committer.close()
+            finally:
+                bar.close()
             report.wall_s = time.perf_counter() - t_start
     return report
 
@@ -492,7 +551,7 @@ def _collect_in_process(spec, num_envs, seeds, handle, want_more, report) -> dic
     def next_seed() -> int | None:
         nonlocal in_flight
         # Keep at most as many attempts in flight as could still be needed.
-        if not want_more() or in_flight >= max(1, report.wanted - report.committed):
+        if not want_more() or in_flight >= max(1, report.wanted - report.accepted):
             return None
         in_flight += 1
         return next(seeds)
@@ -526,7 +585,7 @@ def _collect_with_workers(spec, workers, seeds, handle, want_more, report) -> di
     try:
         # Every result is answered with exactly one task (a seed, or None to stop that worker),
         # so a worker never waits for a task that will not come.
-        needed = report.wanted - report.committed
+        needed = report.wanted - report.accepted
         for i in range(workers):
             if i < needed:
                 tasks.put(next(seeds))
@@ -551,7 +610,7 @@ def _collect_with_workers(spec, workers, seeds, handle, want_more, report) -> di
             elif kind == "result":
                 in_flight -= 1
                 handle(payload)
-                if want_more() and in_flight < report.wanted - report.committed:
+                if want_more() and in_flight < report.wanted - report.accepted:
                     tasks.put(next(seeds))
                     in_flight += 1
                 else:

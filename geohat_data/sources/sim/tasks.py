@@ -140,8 +140,17 @@ class TaskSpec:
 
     def replace(self, **changes: Any) -> TaskSpec:
         """A new task with `changes` merged on top (mappings merge), validated again, e.g.
-        `task.replace(trajectories=10)` for a CLI's `--episodes`."""
-        return TaskSpec.from_dict(deep_merge(self.spec, changes), self.source)
+        `task.replace(trajectories=10)` for a CLI's `--episodes`. An `expert` whose `type`
+        differs from the task's replaces the expert entry whole: another kind of expert shares
+        none of the old one's keys."""
+        base = copy.deepcopy(self.spec)
+        new_expert = changes.get("expert")
+        if isinstance(new_expert, Mapping) and new_expert.get("type") not in (
+            None,
+            base.get("expert", {}).get("type"),
+        ):
+            base.pop("expert", None)
+        return TaskSpec.from_dict(deep_merge(base, changes), self.source)
 
     def to_dict(self) -> dict[str, Any]:
         """A deep copy of the merged task (JSON-serializable)."""

@@ -1,0 +1,746 @@
+"""Whole-body scripted experts for the built-in scenes (`geohat_data.sources.sim.envs`).
+
+Each expert is a per-env phase machine over privileged simulator state (object, goal and drawer
+poses read from the env), driving every part of Fetch through `pd_joint_delta_pos`:
+
+- base: a heading-then-distance P controller to a standoff pose in front of the work object
+  (turn towards the target, drive while roughly facing it, then turn to the final yaw); it may
+  reverse, which the drawer tasks use to pull and push;
+- head: pan / tilt pointed at the work area while working, back to the rest pose at the end;
+- arm: damped-least-squares IK on the 7-joint chain torso_lift_link -> gripper_link (parsed
+  with pytorch_kinematics from Fetch's `fetch_torso_up.urdf`, evaluated in numpy), tracking a
+  Cartesian waypoint that moves in straight lines at a bounded speed; free moves (to a "ready"
+  posture, back to rest) are straight lines in joint space;
+- gripper: +1 open, -1 closed; torso held at the rest keyframe's height.
+
+`pd_joint_delta_pos` adds each arm / body delta to the current joint positions, so a zero action
+under load drifts: every step re-emits the delta towards the held joint target. Action layout
+(13, normalized to [-1, 1]): arm 7 (delta rad / 0.1), gripper 1, body 3 (head_pan, head_tilt,
+torso_lift deltas / 0.1), base 2 (forward m/s / 1.0, yaw rate rad/s / 3.14).
+
+Episodes end at rest: the MS-HAB success checkers need the arm back at the rest keyframe and
+the robot static, so every expert finishes by folding the arm and stopping.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+# Controller bounds of Fetch's pd_joint_delta_pos (see mani_skill/agents/robots/fetch/fetch.py).
+ARM_DELTA = 0.1  # rad per unit arm action
+BODY_DELTA = 0.1  # rad (m for the torso) per unit body action
+BASE_V_MAX = 1.0  # m/s per unit forward action
+BASE_W_MAX = 3.14  # rad/s per unit yaw action
+CONTROL_DT = 0.05  # s per control step (20 Hz)
+
+# Fetch's `rest` keyframe (qpos order of the sim's active joints, virtual base joints first).
+REST_QPOS = np.array(
+    [0, 0, 0, 0.386, 0, -0.370, 0.562, -1.032, 0.695, 0.955, -0.1, 2.077, 0, 0.015, 0.015]
+)
+ARM_JOINTS = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "upperarm_roll_joint",
+    "elbow_flex_joint",
+    "forearm_roll_joint",
+    "wrist_flex_joint",
+    "wrist_roll_joint",
+)
+BODY_JOINTS = ("head_pan_joint", "head_tilt_joint", "torso_lift_joint")
+# Head geometry from fetch.urdf (m): head_pan joint in the torso_lift_link frame, head_tilt joint
+# in the head_pan_link frame.
+HEAD_PAN_IN_TORSO = np.array([0.053125, 0.0, 0.603001])
+HEAD_TILT_IN_PAN = np.array([0.14253, 0.0, 0.057999])
+HEAD_PAN_LIMIT = 1.57
+HEAD_TILT_LIMITS = (-0.76, 1.45)
+
+# Task geometry (m). The gripper_link origin sits between the fingers; the finger pads reach
+# 0.031 m beyond it along the approach (+x) axis.
+REACH_TOP_DOWN = 0.60  # base centre -> cube, horizontally, for top-down grasps
+REACH_DRAWER = 0.65  # base centre -> handle bar, top-down grasps
+PREGRASP_HEIGHT = 0.12  # above the cube / goal before descending
+GRASP_DZ = 0.015  # gripper above the cube centre at the grasp, so the fingertips clear the table
+# Finger target while straddling the handle bar: 0.03 m per finger (gripper action 0.333), so
+# the finger behind the bar clears the drawer front 6 cm behind the bar's centre.
+HANDLE_OPEN = 1.0 / 3.0
+LOST_HANDLE_DIST = 0.04  # gripper this far from the bar centre: the handle slipped out
+PULL_SPEED = 0.015  # m per control step while pulling / pushing the drawer
+DRAWER_OVERSHOOT = 0.01  # pull / push this far past the joint limit so it is reached
+
+
+# IK seeds for the ready postures (arm joint order): elbow out to the right like the rest
+# keyframe, and two elbow-up folds.
+READY_SEEDS = (
+    (-0.8, -0.3, 1.5, 1.5, 0.0, 1.2, 0.0),
+    (0.0, -0.5, 0.0, 1.5, 0.0, 1.2, 0.0),
+    (-0.4, -0.6, 0.7, 1.6, -0.7, 0.8, 0.6),
+)
+
+
+def _wrap(a: np.ndarray | float) -> np.ndarray | float:
+    """Angle(s) wrapped to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _np(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """3x3 rotation of a unit wxyz quaternion."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _pose_to_mat(pose: np.ndarray) -> np.ndarray:
+    """4x4 transform of an xyz + wxyz pose."""
+    t = np.eye(4)
+    t[:3, :3] = _quat_to_mat(pose[3:7])
+    t[:3, 3] = pose[:3]
+    return t
+
+
+def _rot_log(r: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (rad) of a rotation matrix."""
+    c = np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(c)
+    if angle < 1e-7:
+        return np.zeros(3)
+    if angle > np.pi - 1e-4:
+        w, v = np.linalg.eigh((r + r.T) / 2)
+        return v[:, np.argmax(w)] * angle
+    vec = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return vec * angle / (2 * np.sin(angle))
+
+
+# ---------------------------------------------------------------------------- kinematics
+class FetchArmKinematics:
+    """Forward kinematics, Jacobian and damped-least-squares IK of Fetch's arm, gripper_link in
+    the torso_lift_link frame (m, rad).
+
+    The chain is parsed once with pytorch_kinematics (joint order = `ARM_JOINTS`); evaluation is
+    plain numpy, ~20x faster than pytorch_kinematics' torch Jacobian for one 7-joint chain.
+    """
+
+    def __init__(self) -> None:
+        import pytorch_kinematics as pk
+        from mani_skill import PACKAGE_ASSET_DIR
+
+        urdf = f"{PACKAGE_ASSET_DIR}/robots/fetch/fetch_torso_up.urdf"
+        # pytorch_kinematics logs every unknown URDF tag of Fetch's file; they are harmless.
+        level = logging.root.manager.disable
+        logging.disable(logging.WARNING)
+        try:
+            with open(urdf, "rb") as f:
+                chain = pk.build_serial_chain_from_urdf(
+                    f.read(), end_link_name="gripper_link", root_link_name="torso_lift_link"
+                )
+        finally:
+            logging.disable(level)
+        self.joint_names = tuple(chain.get_joint_parameter_names())
+        if self.joint_names != ARM_JOINTS:
+            raise RuntimeError(f"unexpected Fetch arm chain {self.joint_names}")
+        self._offsets: list[np.ndarray] = []
+        self._axes: list[int | None] = []  # index of the unit rotation axis, None if fixed
+        for frame in chain._serial_frames:
+            joint = frame.joint
+            off = np.eye(4)
+            if joint.offset is not None:
+                off = joint.offset.get_matrix()[0].detach().cpu().numpy().astype(np.float64)
+            self._offsets.append(off)
+            if joint.joint_type == "revolute":
+                axis = joint.axis.detach().cpu().numpy()
+                k = int(np.argmax(np.abs(axis)))
+                if not np.isclose(abs(axis[k]), 1.0) or axis[k] < 0:
+                    raise RuntimeError(f"unsupported joint axis {axis} of {joint.name}")
+                self._axes.append(k)
+            else:
+                self._axes.append(None)
+        low, high = (np.asarray(v, dtype=np.float64) for v in chain.get_joint_limits())
+        # pytorch_kinematics reports continuous (roll) joints as [0, 0]: unlimited.
+        unlimited = (low == 0) & (high == 0)
+        self.lower = np.where(unlimited, -np.inf, low)
+        self.upper = np.where(unlimited, np.inf, high)
+
+    def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(4x4 gripper pose in the torso frame, 6x7 geometric Jacobian [linear; angular])."""
+        t = np.eye(4)
+        origins, axes = [], []
+        i = 0
+        for off, k in zip(self._offsets, self._axes, strict=True):
+            t = t @ off
+            if k is None:
+                continue
+            axes.append(t[:3, k].copy())
+            origins.append(t[:3, 3].copy())
+            c, s = np.cos(q[i]), np.sin(q[i])
+            r = np.eye(4)
+            a, b = [(1, 2), (2, 0), (0, 1)][k]
+            r[a, a], r[a, b], r[b, a], r[b, b] = c, -s, s, c
+            t = t @ r
+            i += 1
+        jac = np.zeros((6, len(axes)))
+        for j, (z, o) in enumerate(zip(axes, origins, strict=True)):
+            jac[:3, j] = np.cross(z, t[:3, 3] - o)
+            jac[3:, j] = z
+        return t, jac
+
+    def ik(
+        self,
+        target: np.ndarray,
+        q0: np.ndarray,
+        iters: int = 8,
+        damping: float = 0.05,
+        rot_weight: float = 0.4,
+        max_step: float = 0.25,
+        q_pref: np.ndarray | None = None,
+        null_gain: float = 0.05,
+    ) -> tuple[np.ndarray, float, float]:
+        """Joint vector reaching the 4x4 `target` (torso frame) from `q0`: damped least squares
+        with a weighted orientation error, per-iteration step clamp (rad), joint limits and an
+        optional null-space pull towards `q_pref`. Returns (q, position error m, angle rad)."""
+        q = np.array(q0, dtype=np.float64)
+        w = np.array([1, 1, 1, rot_weight, rot_weight, rot_weight])
+        pos_err = rot_err = np.inf
+        for _ in range(iters):
+            t, jac = self.fk(q)
+            e_pos = target[:3, 3] - t[:3, 3]
+            e_rot = _rot_log(target[:3, :3] @ t[:3, :3].T)
+            pos_err, rot_err = float(np.linalg.norm(e_pos)), float(np.linalg.norm(e_rot))
+            if pos_err < 5e-4 and rot_err < 5e-3:
+                break
+            jw = jac * w[:, None]
+            jj = jw @ jw.T + damping**2 * np.eye(6)
+            dq = jw.T @ np.linalg.solve(jj, np.concatenate([e_pos, e_rot]) * w)
+            if q_pref is not None:
+                j_pinv = jw.T @ np.linalg.inv(jj)
+                dq += (np.eye(len(q)) - j_pinv @ jw) @ (null_gain * (q_pref - q))
+            m = np.abs(dq).max()
+            if m > max_step:
+                dq *= max_step / m
+            q = np.clip(q + dq, self.lower, self.upper)
+        return q, pos_err, rot_err
+
+
+def top_down_rotation(closing_yaw: float) -> np.ndarray:
+    """Gripper orientation (world) pointing straight down, fingers closing along the horizontal
+    direction at `closing_yaw` (rad)."""
+    x = np.array([0.0, 0.0, -1.0])
+    y = np.array([np.cos(closing_yaw), np.sin(closing_yaw), 0.0])
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def horizontal_rotation(approach_yaw: float) -> np.ndarray:
+    """Gripper orientation (world) pointing horizontally at `approach_yaw` (rad), fingers
+    closing horizontally (to grasp a vertical bar)."""
+    x = np.array([np.cos(approach_yaw), np.sin(approach_yaw), 0.0])
+    y = np.array([-np.sin(approach_yaw), np.cos(approach_yaw), 0.0])
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+# ---------------------------------------------------------------------------- commands
+@dataclass
+class _Command:
+    """What one env should do this step (targets; the executor turns them into actions)."""
+
+    base: tuple[float, float, float] | None = None  # world (x, y, yaw) or None = stop
+    # Track the base target along the current heading only (no turning towards it): for
+    # pulling / pushing, where the target moves straight along the base's own axis.
+    base_track: bool = False
+    arm_joint: np.ndarray | None = None  # 7 joint targets (rad), straight joint-space line
+    arm_pos: np.ndarray | None = None  # gripper target position (world, m) ...
+    arm_rot: np.ndarray | None = None  # ... and orientation (3x3 world)
+    arm_speed: float = 0.03  # waypoint speed (m per step)
+    gripper: float = 1.0
+    look_at: np.ndarray | None = None  # world point for the head camera, None = rest
+
+
+@dataclass
+class _Plan:
+    """Per-env memory of the phase machine."""
+
+    phase: str = "approach"
+    t: int = 0  # steps spent in the current phase
+    waypoint: np.ndarray | None = None  # current Cartesian waypoint of the gripper (world)
+    q_des: np.ndarray | None = None  # last IK solution (warm start)
+    data: dict[str, Any] = field(default_factory=dict)
+    retries: int = 0
+
+    def goto(self, phase: str) -> None:
+        self.phase, self.t, self.waypoint = phase, 0, None
+
+
+@dataclass
+class _State:
+    """Privileged state of one env (world frame unless noted; m, rad)."""
+
+    qpos: np.ndarray  # (15,) sim qpos: base x, y, yaw, then the rest
+    arm_q: np.ndarray  # (7,) in ARM_JOINTS order
+    torso: np.ndarray  # 4x4 torso_lift_link pose
+    gripper: np.ndarray  # (7,) gripper_link pose
+    obj: np.ndarray  # (7,) task object pose (cube or handle)
+    goal: np.ndarray  # (3,) goal position
+    grasped: bool
+    extra: dict[str, Any]
+
+    @property
+    def base(self) -> np.ndarray:
+        return self.qpos[:3]
+
+
+# ---------------------------------------------------------------------------- the expert
+class ScriptedExpert:
+    """Whole-body scripted expert for the built-in pick / place / open / close scenes.
+
+    `task` is the env's `subtask` ("pick", "place", "open", "close"); None reads it from the env
+    at `reset`. Deterministic: the same seed gives the same episode.
+    """
+
+    name = "scripted"
+
+    def __init__(
+        self,
+        task: str | None = None,
+        base_gain: float = 3.0,
+        yaw_gain: float = 4.0,
+        base_speed: float = 0.8,
+        yaw_speed: float = 2.5,
+        ik_iters: int = 8,
+    ) -> None:
+        if task is not None and task not in ("pick", "place", "open", "close"):
+            raise ValueError(f"unknown scripted task '{task}'")
+        self.task = task
+        self.base_gain = base_gain
+        self.yaw_gain = yaw_gain
+        self.base_speed = base_speed
+        self.yaw_speed = yaw_speed
+        self.ik_iters = ik_iters
+        self.kin = FetchArmKinematics()
+        self._plans: dict[int, _Plan] = {}
+        self._ready: dict[str, np.ndarray] = {}
+        self._index: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------ protocol
+    def reset(self, env: Any, obs: dict[str, Any], env_ids: np.ndarray) -> None:
+        """Start the phase machine over for `env_ids` (just reset)."""
+        u = env.unwrapped
+        if self.task is None:
+            self.task = str(getattr(u, "subtask", ""))
+            if self.task not in ("pick", "place", "open", "close"):
+                raise ValueError(f"env {type(u).__name__} has no built-in subtask")
+        if self._index is None:
+            names = [j.name for j in u.agent.robot.get_active_joints()]
+
+            def idx(joint: str) -> int:
+                return next(i for i, n in enumerate(names) if n.endswith(joint))
+
+            self._index = {
+                "arm": np.array([idx(n) for n in ARM_JOINTS]),
+                "body": np.array([idx(n) for n in BODY_JOINTS]),
+            }
+        for i in np.asarray(env_ids).reshape(-1).tolist():
+            self._plans[int(i)] = _Plan()
+
+    def act(self, env: Any, obs: dict[str, Any]) -> np.ndarray:
+        """(num_envs, 13) float32 actions for the current state."""
+        u = env.unwrapped
+        states = self._read_states(u, obs)
+        out = np.zeros((len(states), 13), dtype=np.float32)
+        step = {
+            "pick": self._pick,
+            "place": self._place,
+            "open": self._drawer,
+            "close": self._drawer,
+        }[self.task]
+        for i, s in enumerate(states):
+            plan = self._plans.setdefault(i, _Plan())
+            cmd = step(plan, s)
+            out[i] = self._execute(plan, s, cmd)
+            plan.t += 1
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-serializable description for episode metadata."""
+        return {
+            "type": "scripted",
+            "name": self.name,
+            "task": self.task,
+            "base_gain": self.base_gain,
+            "yaw_gain": self.yaw_gain,
+            "base_speed": self.base_speed,
+            "yaw_speed": self.yaw_speed,
+            "ik_iters": self.ik_iters,
+            "ik": "numpy DLS on fetch_torso_up.urdf (torso_lift_link -> gripper_link)",
+        }
+
+    # ------------------------------------------------------------------ state
+    def _read_states(self, u: Any, obs: Any) -> list[_State]:
+        agent = u.agent
+        assert self._index is not None, "reset() first"
+        qpos = _np(agent.robot.get_qpos())
+        torso = _np(agent.torso_lift_link.pose.raw_pose)
+        gripper = _np(agent.tcp.pose.raw_pose)
+        obj = _np(u.task_object_pose().raw_pose)
+        goal = _np(u.task_goal_pos())
+        grasped = None
+        if isinstance(obs, dict) and "is_grasped" in obs.get("extra", {}):
+            grasped = _np(obs["extra"]["is_grasped"]).reshape(-1) > 0.5
+        else:
+            grasped = _np(agent.is_grasping(u.grasp_target(), max_angle=30)).reshape(-1) > 0.5
+        n = qpos.shape[0]
+        extra: list[dict[str, Any]] = [{} for _ in range(n)]
+        if self.task in ("open", "close"):
+            cab = _np(u.cabinet.pose.raw_pose)
+            opening = _np(u.drawer_qpos()).reshape(-1)
+            for i in range(n):
+                r = _quat_to_mat(cab[i, 3:])
+                extra[i] = {
+                    "cab_yaw": float(np.arctan2(r[1, 0], r[0, 0])),
+                    "opening": float(opening[i]),
+                    "travel": float(u.cabinet.get_qlimits()[i, 0, 1]),
+                }
+        return [
+            _State(
+                qpos=qpos[i],
+                arm_q=qpos[i, self._index["arm"]],
+                torso=_pose_to_mat(torso[i]),
+                gripper=gripper[i],
+                obj=obj[i],
+                goal=goal[i],
+                grasped=bool(grasped[i]),
+                extra=extra[i],
+            )
+            for i in range(n)
+        ]
+
+    # ------------------------------------------------------------------ helpers
+    def _ready_q(self, key: str, rot_base: np.ndarray, pos_base: np.ndarray) -> np.ndarray:
+        """A "ready" arm posture holding the gripper at `pos_base` with orientation `rot_base`
+        (base frame, torso at rest height), solved once per expert. Of the IK solutions from a
+        few seeds (the rest keyframe itself is a poor seed: the wrist flips) it keeps the one
+        nearest the rest keyframe, which is elbow-out to the right and so also keeps the
+        forearm out of the head camera's view of the work area."""
+        if key not in self._ready:
+            torso_in_base = np.eye(4)
+            torso_in_base[:3, 3] = [-0.086875, 0.0, 0.37743 + REST_QPOS[3]]
+            target = np.eye(4)
+            target[:3, :3] = rot_base
+            target[:3, 3] = pos_base
+            target = np.linalg.inv(torso_in_base) @ target
+            rest = REST_QPOS[[5, 7, 8, 9, 10, 11, 12]]
+            best, best_cost = None, np.inf
+            for seed in READY_SEEDS:
+                q, ep, er = self.kin.ik(target, np.array(seed, float), iters=300)
+                cost = float(np.abs(q - rest).max()) + 100.0 * (ep > 1e-3 or er > 1e-2)
+                if cost < best_cost:
+                    best, best_cost = q, cost
+            self._ready[key] = best
+        return self._ready[key]
+
+    def _base_err(self, s: _State, target: tuple[float, float, float]) -> tuple[float, float]:
+        d = float(np.hypot(target[0] - s.base[0], target[1] - s.base[1]))
+        return d, float(abs(_wrap(target[2] - s.base[2])))
+
+    def _gripper_err(self, plan: _Plan, s: _State, target: np.ndarray) -> float:
+        return float(np.linalg.norm(s.gripper[:3] - target))
+
+    @staticmethod
+    def _standoff(point: np.ndarray, yaw: float, reach: float) -> tuple[float, float, float]:
+        """Base pose facing `yaw` with `point` `reach` metres straight ahead."""
+        return (
+            float(point[0] - reach * np.cos(yaw)),
+            float(point[1] - reach * np.sin(yaw)),
+            float(yaw),
+        )
+
+    # ------------------------------------------------------------------ pick
+    def _pick(self, plan: _Plan, s: _State) -> _Command:
+        cube = s.obj[:3]
+        standoff = self._standoff(cube, 0.0, REACH_TOP_DOWN)
+        rot = top_down_rotation(self._closing_yaw(s))
+        ready = self._ready_q(
+            "top_down", top_down_rotation(np.pi / 2), np.array([REACH_TOP_DOWN, 0.0, 0.88])
+        )
+        look = cube
+        above = cube + np.array([0.0, 0.0, PREGRASP_HEIGHT])
+        if plan.phase == "approach":
+            d, dyaw = self._base_err(s, standoff)
+            if d < 0.03 and dyaw < 0.05 and np.abs(s.arm_q - ready).max() < 0.2:
+                plan.goto("pregrasp")
+            return _Command(base=standoff, arm_joint=ready, gripper=1.0, look_at=look)
+        if plan.phase == "pregrasp":
+            if self._gripper_err(plan, s, above) < 0.015 or plan.t > 40:
+                plan.goto("descend")
+                plan.data["grasp_rot"] = rot
+            return _Command(base=standoff, arm_pos=above, arm_rot=rot, look_at=look)
+        if plan.phase == "descend":
+            grasp = cube + np.array([0.0, 0.0, GRASP_DZ])
+            if self._gripper_err(plan, s, grasp) < 0.006 or plan.t > 25:
+                plan.goto("close")
+                plan.data["grasp_pos"] = grasp
+            return _Command(
+                base=standoff, arm_pos=grasp, arm_rot=plan.data["grasp_rot"], arm_speed=0.015,
+                look_at=look,
+            )  # fmt: skip
+        if plan.phase == "close":
+            if plan.t >= 6:
+                plan.goto("lift")
+            return _Command(
+                base=standoff, arm_pos=plan.data["grasp_pos"], arm_rot=plan.data["grasp_rot"],
+                gripper=-1.0, look_at=look,
+            )  # fmt: skip
+        if plan.phase == "lift":
+            lift = plan.data["grasp_pos"] + np.array([0.0, 0.0, 0.12])
+            if plan.t >= 4 and not s.grasped:
+                return self._retry(plan, "pregrasp", s)
+            if self._gripper_err(plan, s, lift) < 0.02 or plan.t > 20:
+                plan.goto("rest")
+            return _Command(
+                base=None, arm_pos=lift, arm_rot=plan.data["grasp_rot"], arm_speed=0.02,
+                gripper=-1.0, look_at=look,
+            )  # fmt: skip
+        # rest: fold the arm back with the cube, head to rest, base still
+        if plan.t >= 4 and not s.grasped and plan.retries < 2:
+            return self._retry(plan, "pregrasp", s)
+        return _Command(arm_joint=REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=-1.0)
+
+    def _closing_yaw(self, s: _State) -> float:
+        """Finger closing direction for the cube: one of its face normals (yaw + k * 90 deg),
+        the one nearest the base's left axis so the wrist turns least."""
+        w, x, y, z = s.obj[3:7]
+        cube_yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        ref = s.base[2] + np.pi / 2
+        k = np.round(_wrap(ref - cube_yaw) / (np.pi / 2))
+        return float(cube_yaw + k * np.pi / 2)
+
+    def _retry(self, plan: _Plan, phase: str, s: _State) -> _Command:
+        plan.retries += 1
+        plan.goto(phase)
+        return _Command(base=None, arm_pos=s.gripper[:3] + [0, 0, 0.03], gripper=1.0)
+
+    # ------------------------------------------------------------------ place
+    def _place(self, plan: _Plan, s: _State) -> _Command:
+        goal = s.goal
+        standoff = self._standoff(goal, 0.0, REACH_TOP_DOWN)
+        rot = top_down_rotation(s.base[2] + np.pi / 2)
+        ready = self._ready_q(
+            "top_down", top_down_rotation(np.pi / 2), np.array([REACH_TOP_DOWN, 0.0, 0.88])
+        )
+        # Where the gripper must be for the cube (held off-centre, maybe) to be at `p`.
+        offset = s.obj[:3] - s.gripper[:3]
+        if plan.phase == "approach":
+            d, dyaw = self._base_err(s, standoff)
+            if d < 0.03 and dyaw < 0.05 and np.abs(s.arm_q - ready).max() < 0.2:
+                plan.goto("pre")
+            return _Command(base=standoff, arm_joint=ready, gripper=-1.0, look_at=goal)
+        if plan.phase == "pre":
+            above = goal + np.array([0.0, 0.0, 0.08]) - offset
+            if self._gripper_err(plan, s, above) < 0.015 or plan.t > 40:
+                plan.goto("lower")
+                plan.data["offset"] = offset
+            return _Command(base=standoff, arm_pos=above, arm_rot=rot, gripper=-1.0, look_at=goal)
+        if plan.phase == "lower":
+            target = goal + np.array([0.0, 0.0, 0.005]) - plan.data["offset"]
+            # Never drive the fingertips (0.031 m past the gripper origin) into the table.
+            target[2] = max(target[2], goal[2] + GRASP_DZ)
+            if self._gripper_err(plan, s, target) < 0.006 or plan.t > 25:
+                plan.goto("release")
+                plan.data["release_pos"] = target
+            return _Command(
+                base=standoff, arm_pos=target, arm_rot=rot, arm_speed=0.015, gripper=-1.0,
+                look_at=goal,
+            )  # fmt: skip
+        if plan.phase == "release":
+            if plan.t >= 5:
+                plan.goto("retreat")
+            return _Command(
+                base=standoff, arm_pos=plan.data["release_pos"], arm_rot=rot, gripper=1.0,
+                look_at=goal,
+            )  # fmt: skip
+        if plan.phase == "retreat":
+            up = plan.data["release_pos"] + np.array([0.0, 0.0, 0.10])
+            if self._gripper_err(plan, s, up) < 0.02 or plan.t > 15:
+                plan.goto("rest")
+            return _Command(base=None, arm_pos=up, arm_rot=rot, arm_speed=0.02, look_at=goal)
+        return _Command(arm_joint=REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=1.0)
+
+    # ------------------------------------------------------------------ open / close
+    def _drawer(self, plan: _Plan, s: _State) -> _Command:
+        """Open or close: grasp the horizontal handle bar from above with the fingers closing
+        along the drawer axis, pull / push it with the whole body, release, lift, rest."""
+        yaw = s.extra["cab_yaw"]
+        fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])  # base forward = into the cabinet
+        handle = s.obj[:3]
+        rot = top_down_rotation(yaw)
+        ready = self._ready_q(
+            "drawer", top_down_rotation(0.0), np.array([REACH_DRAWER, 0.0, 0.74 + PREGRASP_HEIGHT])
+        )
+        opening = s.extra["opening"]
+        if "standoff" not in plan.data or plan.phase in ("approach", "pregrasp", "reach"):
+            plan.data["standoff"] = self._standoff(handle, yaw, REACH_DRAWER)
+        standoff = plan.data["standoff"]
+        above = handle + np.array([0.0, 0.0, PREGRASP_HEIGHT])
+        if plan.phase == "approach":
+            d, dyaw = self._base_err(s, standoff)
+            if d < 0.03 and dyaw < 0.05 and np.abs(s.arm_q - ready).max() < 0.2:
+                plan.goto("pregrasp")
+            return _Command(base=standoff, arm_joint=ready, gripper=HANDLE_OPEN, look_at=handle)
+        if plan.phase == "pregrasp":
+            if self._gripper_err(plan, s, above) < 0.015 or plan.t > 40:
+                plan.goto("reach")
+            return _Command(
+                base=standoff, arm_pos=above, arm_rot=rot, gripper=HANDLE_OPEN, look_at=handle
+            )
+        if plan.phase == "reach":
+            if self._gripper_err(plan, s, handle) < 0.006 or plan.t > 25:
+                plan.goto("grasp")
+                plan.data["grasp_pos"] = handle.copy()
+            return _Command(
+                base=standoff, arm_pos=handle, arm_rot=rot, arm_speed=0.015, gripper=HANDLE_OPEN,
+                look_at=handle,
+            )  # fmt: skip
+        if plan.phase == "grasp":
+            if plan.t >= 5:
+                plan.goto("pull")
+                plan.data.update(s=0.0, opening0=opening, done_t=0)
+            return _Command(
+                base=standoff, arm_pos=plan.data["grasp_pos"], arm_rot=rot, gripper=-1.0,
+                look_at=handle,
+            )  # fmt: skip
+        if plan.phase == "pull":
+            # Pull (open) or push (close) the handle along the drawer axis at PULL_SPEED; the
+            # base follows so the arm keeps its posture, the arm takes up the base's lag.
+            if self.task == "open":
+                goal_s = -(s.extra["travel"] - plan.data["opening0"] + DRAWER_OVERSHOOT)
+                done = opening >= s.extra["travel"] - 0.004
+            else:
+                goal_s = plan.data["opening0"] + DRAWER_OVERSHOOT
+                done = opening <= 0.001
+            step = float(np.clip(goal_s - plan.data["s"], -PULL_SPEED, PULL_SPEED))
+            plan.data["s"] += step
+            sv = plan.data["s"]
+            # While pulling (pushing) only the finger behind (in front of) the bar presses, so
+            # the two-finger grasp test may fail: the handle is lost when it is out of the hand.
+            lost = np.linalg.norm(s.gripper[:3] - handle) > LOST_HANDLE_DIST
+            if plan.t >= 2 and lost and not done and plan.retries < 2:
+                return self._retry(plan, "pregrasp", s)
+            if done:
+                plan.data["done_t"] += 1
+            if plan.data["done_t"] >= 1 or plan.t > 60:
+                plan.goto("release")
+            p_sd = np.array(standoff[:2]) + sv * fwd[:2]
+            return _Command(
+                base=(float(p_sd[0]), float(p_sd[1]), yaw), base_track=True,
+                arm_pos=plan.data["grasp_pos"] + sv * fwd, arm_rot=rot, arm_speed=0.03,
+                gripper=-1.0, look_at=handle,
+            )  # fmt: skip
+        if plan.phase == "release":
+            # Centre the opening fingers on the bar (the push / pull left the hand pressed
+            # against one side of it), so lifting away does not drag the drawer.
+            if plan.t >= 4:
+                plan.goto("retreat")
+                plan.data["release_pos"] = handle.copy()
+            return _Command(arm_pos=handle, arm_rot=rot, arm_speed=0.01, gripper=HANDLE_OPEN)
+        if plan.phase == "retreat":
+            up = plan.data["release_pos"] + np.array([0.0, 0.0, PREGRASP_HEIGHT])
+            if self._gripper_err(plan, s, up) < 0.02 or plan.t > 15:
+                plan.goto("rest")
+            return _Command(arm_pos=up, arm_rot=rot, arm_speed=0.025, gripper=HANDLE_OPEN)
+        return _Command(arm_joint=REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=HANDLE_OPEN)
+
+    # ------------------------------------------------------------------ executor
+    def _execute(self, plan: _Plan, s: _State, cmd: _Command) -> np.ndarray:
+        a = np.zeros(13)
+        a[0:7] = self._arm_action(plan, s, cmd)
+        a[7] = cmd.gripper
+        a[8:11] = self._body_action(s, cmd.look_at)
+        a[11:13] = self._base_action(s, cmd.base, cmd.base_track)
+        return np.clip(a, -1.0, 1.0)
+
+    def _arm_action(self, plan: _Plan, s: _State, cmd: _Command) -> np.ndarray:
+        if cmd.arm_joint is not None:
+            plan.q_des = None
+            d = np.asarray(cmd.arm_joint) - s.arm_q
+            # A straight line in joint space: every joint arrives at the same time.
+            m = np.abs(d).max()
+            scale = min(1.0, ARM_DELTA / m) if m > 0 else 1.0
+            return d * scale / ARM_DELTA
+        if cmd.arm_pos is None:
+            # Hold: the IK target of last step, else where the arm is.
+            q_hold = plan.q_des if plan.q_des is not None else s.arm_q
+            return (q_hold - s.arm_q) / ARM_DELTA
+        if plan.waypoint is None:
+            plan.waypoint = s.gripper[:3].copy()
+        step = np.asarray(cmd.arm_pos) - plan.waypoint
+        n = np.linalg.norm(step)
+        if n > cmd.arm_speed:
+            step *= cmd.arm_speed / n
+        plan.waypoint = plan.waypoint + step
+        rot = cmd.arm_rot if cmd.arm_rot is not None else _quat_to_mat(s.gripper[3:7])
+        target = np.eye(4)
+        target[:3, :3] = rot
+        target[:3, 3] = plan.waypoint
+        target_torso = np.linalg.inv(s.torso) @ target
+        seed = plan.q_des if plan.q_des is not None else s.arm_q
+        q, _, _ = self.kin.ik(target_torso, seed, iters=self.ik_iters)
+        plan.q_des = q
+        return (q - s.arm_q) / ARM_DELTA
+
+    def _body_action(self, s: _State, look_at: np.ndarray | None) -> np.ndarray:
+        assert self._index is not None
+        body_q = s.qpos[self._index["body"]]  # head_pan, head_tilt, torso
+        target = REST_QPOS[[4, 6, 3]].copy()
+        if look_at is not None:
+            p = (np.linalg.inv(s.torso) @ np.append(look_at, 1.0))[:3] - HEAD_PAN_IN_TORSO
+            pan = float(np.clip(np.arctan2(p[1], p[0]), -HEAD_PAN_LIMIT, HEAD_PAN_LIMIT))
+            horiz = np.hypot(p[0], p[1]) - HEAD_TILT_IN_PAN[0]
+            tilt = np.arctan2(-(p[2] - HEAD_TILT_IN_PAN[2]), max(horiz, 1e-3))
+            target[0], target[1] = pan, float(np.clip(tilt, *HEAD_TILT_LIMITS))
+        return np.clip((target - body_q) / BODY_DELTA, -1.0, 1.0)
+
+    def _base_action(
+        self, s: _State, target: tuple[float, float, float] | None, track: bool = False
+    ) -> np.ndarray:
+        if target is None:
+            return np.zeros(2)
+        x, y, yaw = s.base
+        dx, dy = target[0] - x, target[1] - y
+        d = float(np.hypot(dx, dy))
+        if d > 0.04 and not track:
+            # Heading first: turn towards the target (or away from it, reversing, when it lies
+            # behind), drive only while roughly facing it.
+            heading = np.arctan2(dy, dx)
+            sign = 1.0
+            if np.cos(heading - yaw) < 0 and d < 0.5:
+                heading, sign = heading + np.pi, -1.0
+            e = float(_wrap(heading - yaw))
+            v = sign * self.base_gain * d * max(np.cos(e), 0.0) ** 4 if abs(e) < 0.6 else 0.0
+            w = self.yaw_gain * e
+        else:
+            # At the standoff: turn to the final yaw, hold the distance along the heading.
+            along = dx * np.cos(yaw) + dy * np.sin(yaw)
+            v = self.base_gain * along
+            w = self.yaw_gain * float(_wrap(target[2] - yaw))
+        v = float(np.clip(v, -self.base_speed, self.base_speed))
+        w = float(np.clip(w, -self.yaw_speed, self.yaw_speed))
+        return np.array([v / BASE_V_MAX, w / BASE_W_MAX])
+
+
+def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
+    """Factory for `experts.make_expert({"type": "scripted", "task": ..., ...})`."""
+    kwargs = {k: spec[k] for k in ("base_gain", "yaw_gain", "base_speed", "yaw_speed") if k in spec}
+    if "ik_iters" in spec:
+        kwargs["ik_iters"] = int(spec["ik_iters"])
+    return ScriptedExpert(task=spec.get("task"), **kwargs)

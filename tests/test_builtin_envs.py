@@ -1,0 +1,267 @@
+"""The built-in offline scenes (GeoHAT-{PickCube,PlaceCube,OpenDrawer,CloseDrawer}-v0) and their
+scripted experts: MS-HAB observation interface, determinism, randomization, success semantics.
+
+One state-obs env per task is shared by the module (creating one costs ~1 s); a single rendering
+env checks the camera observations (the first rendering env in a process costs several seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+gym = pytest.importorskip("gymnasium")
+pytest.importorskip("mani_skill")
+torch = pytest.importorskip("torch")
+
+from geohat_data.sources.sim.envs import BUILTIN_ENV_IDS  # noqa: E402
+from geohat_data.sources.sim.envs.drawer import DRAWER_TRAVEL  # noqa: E402
+from geohat_data.sources.sim.experts import make_expert  # noqa: E402
+from geohat_data.sources.sim.experts.base import Expert  # noqa: E402
+from geohat_data.sources.sim.experts.scripted import (  # noqa: E402
+    ARM_JOINTS,
+    FetchArmKinematics,
+    ScriptedExpert,
+)
+
+TASKS = ("pick", "place", "open", "close")
+EXTRA_SHAPES = {
+    "tcp_pose_wrt_base": 7,
+    "obj_pose_wrt_base": 7,
+    "goal_pos_wrt_base": 3,
+    "is_grasped": 1,
+}
+ZERO = np.zeros(13, dtype=np.float32)
+
+
+@pytest.fixture(scope="module")
+def envs() -> Any:
+    made: dict[str, Any] = {}
+
+    def get(task: str) -> Any:
+        if task not in made:
+            made[task] = gym.make(BUILTIN_ENV_IDS[task], obs_mode="state_dict")
+        return made[task]
+
+    yield get
+    for env in made.values():
+        env.close()
+
+
+def _flat(obs: dict[str, Any]) -> dict[str, np.ndarray]:
+    out = {}
+    for group, sub in obs.items():
+        for key, value in sub.items():
+            out[f"{group}/{key}"] = value.detach().cpu().numpy()
+    return out
+
+
+def _hold_rest(env: Any) -> np.ndarray:
+    """An action that keeps the gripper where it is (0 would move the fingers to 0.02 m)."""
+    action = ZERO.copy()
+    action[7] = (float(env.unwrapped.agent.robot.get_qpos()[0, -1]) - 0.02) / 0.03
+    return action
+
+
+def test_registered() -> None:
+    for env_id in BUILTIN_ENV_IDS.values():
+        spec = gym.spec(env_id)
+        assert spec.max_episode_steps == 200
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_observation_interface(envs: Any, task: str) -> None:
+    env = envs(task)
+    u = env.unwrapped
+    assert u.robot_uids == "fetch" and u.control_mode == "pd_joint_delta_pos"
+    assert env.action_space.shape == (13,)
+    # Only Fetch's own cameras are observation sensors.
+    assert set(u._sensors) == {"fetch_head", "fetch_hand"}
+    obs, info = env.reset(seed=3)
+    assert set(obs) == {"agent", "extra"}
+    assert obs["agent"]["qpos"].shape == (1, 12) and obs["agent"]["qvel"].shape == (1, 12)
+    assert obs["agent"]["qpos"].dtype == torch.float32
+    assert set(obs["extra"]) == set(EXTRA_SHAPES)
+    for key, dim in EXTRA_SHAPES.items():
+        assert obs["extra"][key].shape == (1, dim), key
+        assert obs["extra"][key].dtype == torch.float32, key
+    # qpos drops exactly the three virtual base joints.
+    full = u.agent.robot.get_qpos()
+    assert torch.equal(obs["agent"]["qpos"], full[:, 3:])
+    # tcp pose is gripper_link in the base_link frame, unit quaternion.
+    live = (u.agent.base_link.pose.inv() * u.agent.tcp.pose).raw_pose
+    np.testing.assert_allclose(obs["extra"]["tcp_pose_wrt_base"][0, :3], live[0, :3], atol=1e-5)
+    assert abs(float(torch.linalg.norm(obs["extra"]["tcp_pose_wrt_base"][0, 3:])) - 1) < 1e-5
+    obj = (u.agent.base_link.pose.inv() * u.task_object_pose()).raw_pose
+    np.testing.assert_allclose(obs["extra"]["obj_pose_wrt_base"][0, :3], obj[0, :3], atol=1e-5)
+    for key in ("success", "fail", "is_grasped", "ee_rest", "robot_rest", "is_static"):
+        assert info[key].dtype == torch.bool and info[key].shape == (1,), key
+    assert not bool(info["success"][0])
+    # The start is at rest (arm folded, static) but away from the work: the base must move.
+    assert bool(info["ee_rest"][0]) and bool(info["robot_rest"][0])
+    # (In place the cube starts in the hand: there the goal is what lies away from the base.)
+    work = obs["extra"]["goal_pos_wrt_base" if task == "place" else "obj_pose_wrt_base"]
+    assert float(torch.linalg.norm(work[0, :2])) > 0.75
+    # Rewards are finite and within [0, 1] (normalized dense).
+    _, reward, _, _, _ = env.step(_hold_rest(env))
+    assert 0.0 <= float(reward[0]) <= 1.0
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_deterministic_and_randomized(envs: Any, task: str) -> None:
+    env = envs(task)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.5, 0.5, size=(5, 13)).astype(np.float32)
+
+    def rollout(seed: int) -> list[dict[str, np.ndarray]]:
+        obs, _ = env.reset(seed=seed)
+        frames = [_flat(obs)]
+        for a in actions:
+            obs, *_ = env.step(a)
+            frames.append(_flat(obs))
+        return frames
+
+    first, again = rollout(11), rollout(11)
+    for a, b in zip(first, again, strict=True):
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    starts = []
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        base = env.unwrapped.agent.robot.get_qpos()[0, :3].numpy()
+        work = obs["extra"]["goal_pos_wrt_base" if task == "place" else "obj_pose_wrt_base"]
+        starts.append(np.concatenate([base, work[0].numpy()]))
+    starts = np.stack(starts)
+    # Base x, y, yaw and the object pose differ from seed to seed.
+    assert np.all(np.ptp(starts[:, :5], axis=0) > 1e-3)
+
+
+@pytest.mark.parametrize("task", ["open", "close"])
+def test_drawer_success_follows_the_joint(envs: Any, task: str) -> None:
+    env = envs(task)
+    u = env.unwrapped
+    obs, info = env.reset(seed=5)
+    frac0 = float(info["open_fraction"][0])
+    assert (frac0 == pytest.approx(0.0, abs=1e-6)) if task == "open" else frac0 >= 0.6
+    assert not bool(info["success"][0])
+    done, undone = (0.95, 0.5) if task == "open" else (0.0, 0.5)
+    u.cabinet.set_qpos(torch.tensor([[done * DRAWER_TRAVEL]]))
+    _, _, terminated, _, info = env.step(_hold_rest(env))
+    assert bool(info["drawer_done"][0]) and bool(info["success"][0]) and bool(terminated[0])
+    # Success is re-evaluated each step: undoing the drawer turns it off again.
+    u.cabinet.set_qpos(torch.tensor([[undone * DRAWER_TRAVEL]]))
+    _, _, _, _, info = env.step(_hold_rest(env))
+    assert not bool(info["success"][0])
+    # Success also needs the arm at rest: the joint alone is not enough.
+    u.cabinet.set_qpos(torch.tensor([[done * DRAWER_TRAVEL]]))
+    qpos = u.agent.robot.get_qpos().clone()
+    qpos[0, 11] -= 0.5  # wrist_flex
+    u.agent.robot.set_qpos(qpos)
+    info = u.get_info()
+    assert bool(info["drawer_done"][0]) and not bool(info["robot_rest"][0])
+    assert not bool(info["success"][0])
+
+
+def test_place_success_needs_release_at_goal(envs: Any) -> None:
+    env = envs("place")
+    u = env.unwrapped
+    obs, info = env.reset(seed=2)
+    # Like MS-HAB's place, the episode starts with the cube grasped, arm at rest.
+    assert bool(info["is_grasped"][0]) and float(obs["extra"]["is_grasped"][0, 0]) == 1.0
+    assert not bool(info["success"][0])
+    goal = u.task_goal_pos()
+    # Teleport the cube onto the goal, out of the hand (fingers opening): success.
+    u.cube.set_pose(type(u.cube.pose).create_from_pq(p=goal))
+    open_hand = ZERO.copy()
+    open_hand[7] = 1.0
+    for _ in range(3):
+        _, _, _, _, info = env.step(open_hand)
+    assert not bool(info["is_grasped"][0]) and bool(info["obj_at_goal"][0])
+    assert bool(info["success"][0])
+    # 0.2 m away from the goal (MS-HAB's radius is 0.15 m): no success.
+    u.cube.set_pose(type(u.cube.pose).create_from_pq(p=goal + torch.tensor([[0.0, 0.2, 0.0]])))
+    _, _, _, _, info = env.step(open_hand)
+    assert not bool(info["obj_at_goal"][0]) and not bool(info["success"][0])
+
+
+def test_kinematics_match_the_sim(envs: Any) -> None:
+    env = envs("pick")
+    u = env.unwrapped
+    env.reset(seed=0)
+    kin = FetchArmKinematics()
+    names = [j.name for j in u.agent.robot.get_active_joints()]
+    idx = [names.index(n) for n in ARM_JOINTS]
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        qpos = u.agent.robot.get_qpos().clone()
+        qpos[0, idx] = torch.as_tensor(rng.uniform(-1.0, 1.0, 7), dtype=torch.float32)
+        u.agent.robot.set_qpos(qpos)
+        sim = (u.agent.torso_lift_link.pose.inv() * u.agent.tcp.pose).raw_pose[0].numpy()
+        t, _ = kin.fk(qpos[0, idx].numpy().astype(np.float64))
+        np.testing.assert_allclose(t[:3, 3], sim[:3], atol=1e-3)
+    # IK reaches a pose that FK produced.
+    q_goal = np.array([0.2, -0.4, 0.3, 1.2, -0.2, 0.9, 0.1])
+    target, _ = kin.fk(q_goal)
+    q, pos_err, rot_err = kin.ik(target, q_goal + 0.2, iters=100)
+    assert pos_err < 1e-3 and rot_err < 1e-2
+
+
+def test_expert_protocol() -> None:
+    expert = make_expert({"type": "scripted", "task": "pick"})
+    assert isinstance(expert, ScriptedExpert) and isinstance(expert, Expert)
+    json.dumps(expert.describe())
+    with pytest.raises(ValueError):
+        ScriptedExpert(task="juggle")
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_scripted_expert_succeeds(envs: Any, task: str) -> None:
+    env = envs(task)
+    expert = ScriptedExpert()  # reads the task from the env
+    for seed in (100, 101):
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, obs, np.array([0]))
+        success_step = None
+        for t in range(1, 201):
+            action = expert.act(env, obs)
+            assert action.shape == (1, 13) and action.dtype == np.float32
+            obs, _, _, truncated, info = env.step(np.clip(action[0], -1, 1))
+            if bool(info["success"][0]):
+                success_step = t
+                break
+            assert not bool(info["fail"][0])
+        assert success_step is not None, f"{task} seed {seed}: phase {expert._plans[0].phase}"
+    assert expert.task == task
+
+
+def test_rgbd_observations() -> None:
+    env = gym.make(BUILTIN_ENV_IDS["open"], obs_mode="rgbd")
+    try:
+        obs, _ = env.reset(seed=0)
+        assert set(obs["sensor_data"]) == {"fetch_head", "fetch_hand"}
+        assert set(obs["sensor_param"]) == {"fetch_head", "fetch_hand"}
+        expert = ScriptedExpert()
+        expert.reset(env, obs, np.array([0]))
+        for _ in range(3):
+            obs, *_ = env.step(expert.act(env, obs)[0])
+        for cam in ("fetch_head", "fetch_hand"):
+            rgb, depth = obs["sensor_data"][cam]["rgb"], obs["sensor_data"][cam]["depth"]
+            assert rgb.shape == (1, 128, 128, 3) and rgb.dtype == torch.uint8
+            assert depth.shape == (1, 128, 128, 1) and depth.dtype == torch.int16
+            valid = depth[depth > 0]
+            # mm; the floor runs out to the horizon, but the work area lies within PointMap range.
+            assert int((valid <= 3000).sum()) > 1000
+            params = obs["sensor_param"][cam]
+            assert params["intrinsic_cv"].shape == (1, 3, 3)
+            assert params["extrinsic_cv"].shape == (1, 3, 4)
+            assert params["cam2world_gl"].shape == (1, 4, 4)
+        assert obs["agent"]["qpos"].shape == (1, 12)
+        assert set(obs["extra"]) == set(EXTRA_SHAPES)
+    finally:
+        env.close()

@@ -1,0 +1,233 @@
+"""`geohat-data collect` on the built-in offline scenes: real envs, real experts, real stores."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from geohat_data.sources.sim.collector import collect, make_env, rollout_spec_for_task
+from geohat_data.sources.sim.tasks import get_task, load_tasks
+from geohat_data.store.merge import merge_stores
+from geohat_data.store.reader import open_store
+from geohat_data.store.validate import validate_store
+
+REPO = Path(__file__).resolve().parent.parent
+BUILTIN = [name for name, t in load_tasks().items() if t.kind == "builtin"]
+
+pytestmark = [pytest.mark.render, pytest.mark.slow]
+
+
+def _cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
+    env = dict(os.environ, LP_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    return subprocess.run(
+        [sys.executable, "-m", "geohat_data.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        **kwargs,
+    )
+
+
+def _replay_first_success(task_name: str, seed: int, actions: np.ndarray) -> list[bool]:
+    """Success flags from replaying the stored actions on a fresh env with the same seed."""
+    spec = dataclasses.replace(
+        rollout_spec_for_task(get_task(task_name)),
+        env_kwargs={**get_task(task_name).env_kwargs, "obs_mode": "state_dict"},
+    )
+    env = make_env(spec)
+    try:
+        env.reset(seed=seed)
+        flags = []
+        for a in actions:
+            _, _, _, _, info = env.step(a)
+            flags.append(bool(np.asarray(info["success"]).reshape(-1)[0]))
+        return flags
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task_name", BUILTIN)
+def test_collect_builtin_task_truncates_at_first_success(task_name: str, tmp_path: Path) -> None:
+    out = tmp_path / f"{task_name}.zarr"
+    result = _cli(
+        "collect",
+        "--task",
+        task_name,
+        "--episodes",
+        "2",
+        "-o",
+        str(out),
+        "--workers",
+        "2",
+        "--no-progress",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert validate_store(out).ok
+    store = open_store(out)
+    assert store.num_episodes == 2
+    assert store.attrs["task"] == task_name
+    seeds = [m["seed"] for m in store.all_episode_meta()]
+    assert len(set(seeds)) == 2
+    meta = store.episode_meta(0)
+    assert meta["success_step"] == meta["length"] - 1 and meta["truncated_at_success"]
+    assert meta["expert"]["type"] == "scripted"
+    ep = store.load_episode(0)
+    assert ep.state.shape[1] == get_task(task_name).state_dim
+    assert np.all(np.abs(ep.action) <= 1.0)
+    # The cut is exactly at the first success: replaying the stored actions succeeds at the
+    # last stored step and not before it.
+    flags = _replay_first_success(task_name, meta["seed"], ep.action)
+    assert flags[-1] and not any(flags[:-1]), flags
+
+
+def test_kill_and_resume_loses_and_repeats_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "pick.zarr"
+    args = [
+        "collect",
+        "--task",
+        "builtin_pick_cube",
+        "--episodes",
+        "4",
+        "-o",
+        str(out),
+        "--workers",
+        "2",
+        "--no-progress",
+    ]
+    env = dict(os.environ, LP_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "geohat_data.cli", *args],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
+    deadline = time.time() + 400
+    try:
+        while time.time() < deadline:
+            time.sleep(1.0)
+            if (out / "zarr.json").exists() and open_store(out).num_episodes >= 1:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        else:
+            pytest.fail("no episode committed in time")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the collector and its workers, mid-episode
+        proc.wait()
+    killed_at = open_store(out).num_episodes
+    assert 1 <= killed_at < 4 and validate_store(out).ok
+    result = _cli(*args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    store = open_store(out)
+    seeds = [m["seed"] for m in store.all_episode_meta()]
+    assert store.num_episodes == 4 and len(set(seeds)) == 4, seeds
+    failed = set(store.attrs["collection"]["failed_seeds"])
+    assert not failed & set(seeds)
+    assert validate_store(out).ok
+
+
+def test_shards_merged_equal_one_run(tmp_path: Path) -> None:
+    task = get_task("builtin_pick_cube")
+    spec = rollout_spec_for_task(task)
+    one = collect(spec, tmp_path / "one.zarr", episodes=2, workers=2, progress=False)
+    assert one.committed == 2
+    for shard in (0, 1):
+        collect(
+            spec,
+            tmp_path / f"s{shard}.zarr",
+            episodes=1,
+            workers=1,
+            shard=shard,
+            num_shards=2,
+            progress=False,
+        )
+    s0, s1 = (open_store(tmp_path / f"s{i}.zarr") for i in (0, 1))
+    assert {m["seed"] for m in s0.all_episode_meta()} <= {0, 2, 4, 6, 8}
+    assert {m["seed"] for m in s1.all_episode_meta()} <= {1, 3, 5, 7, 9}
+    merge_stores(
+        [tmp_path / "s0.zarr", tmp_path / "s1.zarr"], tmp_path / "merged.zarr", progress=False
+    )
+    merged, single = open_store(tmp_path / "merged.zarr"), open_store(tmp_path / "one.zarr")
+    by_seed = {m["seed"]: i for i, m in enumerate(single.all_episode_meta())}
+    assert merged.num_episodes == 2
+    compared = 0
+    for i, m in enumerate(merged.all_episode_meta()):
+        if m["seed"] in by_seed:
+            a, b = merged.load_episode(i), single.load_episode(by_seed[m["seed"]])
+            np.testing.assert_array_equal(a.action, b.action)
+            np.testing.assert_array_equal(a.cameras["wrist"].rgb, b.cameras["wrist"].rgb)
+            compared += 1
+    # The expert succeeds on seeds 0 and 1, so both runs hold exactly those two.
+    assert compared == 2
+    assert validate_store(tmp_path / "merged.zarr").ok
+
+
+def test_mshab_task_without_assets_fails_fast(tmp_path: Path) -> None:
+    result = _cli(
+        "collect",
+        "--task",
+        "open_fridge",
+        "--episodes",
+        "1",
+        "-o",
+        str(tmp_path / "f.zarr"),
+        "--asset-dir",
+        str(tmp_path / "assets"),
+    )
+    assert result.returncode == 2
+    assert "mshab" in result.stderr and "download_asset ReplicaCAD" in result.stderr
+    assert "mshab_checkpoints" in result.stderr
+    assert not (tmp_path / "f.zarr").exists() and not (tmp_path / "assets").exists()
+
+
+def test_sb3_expert_failures_are_dropped_and_counted(tmp_path: Path) -> None:
+    from geohat_data.sources.sim.train_expert import train_expert
+
+    task = get_task("builtin_pick_cube")
+    model = train_expert(
+        task.env_id,
+        tmp_path / "tiny_ppo",
+        algo="ppo",
+        total_steps=256,
+        env_kwargs=task.env_kwargs,
+        eval_episodes=1,
+        progress=False,
+    )
+    result = _cli(
+        "collect",
+        "--task",
+        "builtin_pick_cube",
+        "--episodes",
+        "2",
+        "-o",
+        str(tmp_path / "sb3.zarr"),
+        "--workers",
+        "0",
+        "--expert-checkpoint",
+        str(model),
+        "--expert-type",
+        "sb3_ppo",
+        "--max-attempts",
+        "2",
+        "--no-progress",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    store = open_store(tmp_path / "sb3.zarr")
+    record = store.attrs["collection"]
+    # An untrained policy never succeeds: nothing is stored, every attempt is counted.
+    assert store.num_episodes == 0 and record["attempts"] == 2 and record["failures"] == 2
+    assert sorted(record["failed_seeds"]) == [0, 1]
+    assert record["expert_description"]["algo"] == "ppo"
+    assert "expert success rate 0.0 %" in result.stdout
+    assert json.loads(model.with_suffix(".json").read_text())["algo"] == "ppo"
