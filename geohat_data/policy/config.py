@@ -1,0 +1,276 @@
+"""Policy configuration: the PolicyConfig dataclasses and loading a training run from pipelines/train/.
+
+A training file has a `model` section (PolicyConfig) and a `training` section (read by the
+training module); both are validated by `schemas/train.schema.json`. Defaults are the paper's
+values, so a file only states what it changes.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from geohat_data.config import ConfigError, load_file, resolve_pipeline, validate_against
+
+SCHEMA = "train"
+
+FUSION_MODES = ("gated", "addition", "concatenation")
+GEOMETRY_INPUTS = ("pointmap", "none")
+ACTION_REPRESENTATIONS = ("hybrid", "single_stream", "ordered_stream")
+
+
+@dataclass
+class LoRAConfig:
+    """Low-rank adapters on the backbone's attention projections (rank 0 = none)."""
+
+    rank: int = 16
+    alpha: float = 16.0
+    dropout: float = 0.1
+    targets: tuple[str, ...] = ("qkv", "proj")
+
+
+@dataclass
+class VisionConfig:
+    """DINOv2-style ViT; defaults are ViT-B/14 as released (518 px, 37 x 37 positional grid)."""
+
+    backbone: str = "dinov2"
+    embed_dim: int = 768
+    depth: int = 12
+    num_heads: int = 12
+    mlp_ratio: float = 4.0
+    patch_size: int = 14
+    pretrain_grid: int = 37
+    layerscale_init: float = 1.0
+    weights: str | None = None
+    freeze: bool = True
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
+
+
+@dataclass
+class GeometryConfig:
+    """Fourier spatial encoder over per-patch PointMap statistics."""
+
+    input: str = "pointmap"
+    num_bands: int = 4
+    hidden_dims: tuple[int, ...] = (768, 1024)
+
+
+@dataclass
+class DecoderConfig:
+    """Hybrid whole-body action decoder."""
+
+    num_blocks: int = 24
+    num_heads: int = 8
+    mlp_ratio: float = 4.0
+    top_k: int | None = 64
+    action_representation: str = "hybrid"
+    state_hidden_dim: int = 2048
+    timestep_freq_dim: int = 256
+    dropout: float = 0.0
+
+
+@dataclass
+class DiffusionConfig:
+    """Noise schedule and sampler (diffusers DDPM for training, DDIM for inference)."""
+
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "sample"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+
+
+@dataclass
+class LossConfig:
+    """lambda_arm and lambda_base of the paper's objective."""
+
+    arm_weight: float = 1.0
+    base_weight: float = 1.0
+
+
+@dataclass
+class PolicyConfig:
+    """Every size and switch of GeoHATPolicy; `from_dict` / `to_dict` map to a YAML model section."""
+
+    hidden_dim: int = 512
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    fusion: str = "gated"
+    camera_embedding: bool = True
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        # Constraints between keys, which the schema cannot express.
+        v, d = self.vision, self.decoder
+        if v.embed_dim % v.num_heads:
+            raise ConfigError(
+                f"model/vision/embed_dim {v.embed_dim} is not a multiple of "
+                f"model/vision/num_heads {v.num_heads}"
+            )
+        if self.hidden_dim % d.num_heads:
+            raise ConfigError(
+                f"model/hidden_dim {self.hidden_dim} is not a multiple of "
+                f"model/decoder/num_heads {d.num_heads}"
+            )
+        if self.fusion not in FUSION_MODES:
+            raise ConfigError(f"model/fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
+        if self.geometry.input not in GEOMETRY_INPUTS:
+            raise ConfigError(
+                f"model/geometry/input must be one of {GEOMETRY_INPUTS}, got {self.geometry.input!r}"
+            )
+        if d.action_representation not in ACTION_REPRESENTATIONS:
+            raise ConfigError(
+                f"model/decoder/action_representation must be one of {ACTION_REPRESENTATIONS}, "
+                f"got {d.action_representation!r}"
+            )
+        if self.diffusion.num_inference_steps > self.diffusion.num_train_timesteps:
+            raise ConfigError(
+                f"model/diffusion/num_inference_steps {self.diffusion.num_inference_steps} exceeds "
+                f"num_train_timesteps {self.diffusion.num_train_timesteps}"
+            )
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None, source: str = "model config") -> PolicyConfig:
+        """Validate a model section against the schema and fill the paper's defaults."""
+        d = {} if d is None else dict(d)
+        validate_against({"model": d}, SCHEMA, source)
+        return _build(cls, d)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (lists, not tuples): YAML/JSON-serializable, `from_dict` round-trips it."""
+        return _plain(asdict(self))
+
+    @property
+    def uses_geometry(self) -> bool:
+        return self.geometry.input == "pointmap"
+
+
+def _build(cls: type, d: Mapping[str, Any]) -> Any:
+    kwargs: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.name not in d:
+            continue
+        value = d[f.name]
+        default = f.default_factory() if callable(f.default_factory) else f.default
+        if is_dataclass(default) and isinstance(value, Mapping):
+            value = _build(type(default), value)
+        elif isinstance(default, tuple) and value is not None:
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    return x
+
+
+# -------------------------------------------------------------------------- training section
+DEFAULT_TRAINING: dict[str, Any] = {
+    "seed": 0,
+    "batch_size": 64,
+    "max_steps": 30000,
+    "optimizer": {
+        "name": "adamw",
+        "lr": 1.0e-4,
+        "weight_decay": 1.0e-6,
+        "betas": [0.9, 0.999],
+        "eps": 1.0e-8,
+    },
+    "lr_scheduler": {"name": "cosine", "warmup_steps": 500},
+    "ema": {
+        "enabled": True,
+        "power": 0.75,
+        "inv_gamma": 1.0,
+        "min_value": 0.0,
+        "max_value": 0.9999,
+        "update_after_step": 0,
+    },
+    "grad_clip_norm": None,
+    "precision": "auto",
+    "horizon": 16,
+    "n_action_steps": 8,
+    "crop_size": 126,
+    "random_crop": True,
+    "cameras": ["head", "wrist"],
+    "val_fraction": 0.1,
+    "val_every_steps": 1000,
+    "checkpoint_every_steps": 1000,
+    "log_every_steps": 50,
+    "num_workers": 2,
+    "depth_noise_sigma_mm": 0.0,
+    "depth_dropout_fraction": 0.0,
+}
+
+
+def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """Mappings merge key by key; anything else is replaced."""
+    out = copy.deepcopy(dict(base))
+    for key, value in over.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: str) -> None:
+    for dotted, value in overrides.items():
+        keys = dotted.split(".")
+        node = data
+        for i, key in enumerate(keys[:-1]):
+            child = node.setdefault(key, {})
+            if not isinstance(child, dict):
+                raise ConfigError(
+                    f"{source}: override {dotted!r}: {'/'.join(keys[: i + 1])} is not a mapping"
+                )
+            node = child
+        node[keys[-1]] = value
+
+
+def load_train_config(
+    name_or_path: str | Path, overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Load `pipelines/train/<name>.yaml` (or a path), validate it, fill every default.
+
+    Args:
+        name_or_path: a bare name ("geohat_cpu_tiny") or a YAML/JSON file path.
+        overrides: dotted keys applied before validation, e.g. {"model.fusion": "addition",
+            "training.max_steps": 100} (the ablation switches from a command line).
+
+    Returns:
+        {"description": str, "model": complete PolicyConfig.to_dict(), "training": complete
+        training section}; the result validates against the schema again.
+
+    Raises:
+        ConfigError naming the file and the key at fault.
+    """
+    path = resolve_pipeline("train", name_or_path)
+    data = load_file(path, None)
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{path}: expected a mapping with a 'model' section, got {type(data).__name__}"
+        )
+    if overrides:
+        _apply_overrides(data, overrides, str(path))
+    validate_against(data, SCHEMA, str(path))
+    try:
+        model = PolicyConfig.from_dict(data["model"], source=str(path)).to_dict()
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    training = _merge(DEFAULT_TRAINING, data.get("training") or {})
+    if training["n_action_steps"] > training["horizon"]:
+        raise ConfigError(
+            f"{path}: training/n_action_steps {training['n_action_steps']} exceeds "
+            f"training/horizon {training['horizon']}"
+        )
+    return {"description": data.get("description", ""), "model": model, "training": training}

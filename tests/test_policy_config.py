@@ -1,0 +1,138 @@
+"""Training configs: pipelines/train/*.yaml load, validate, fill defaults and name bad keys."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from geohat_data.config import ConfigError, schema_errors
+from geohat_data.policy import DEFAULT_TRAINING, PolicyConfig, load_train_config
+from geohat_data.resources import pipelines_dir
+
+
+def test_both_shipped_configs_load_complete_and_revalidate() -> None:
+    for name in ("geohat_paper", "geohat_cpu_tiny"):
+        cfg = load_train_config(name)
+        assert set(cfg) == {"description", "model", "training"}
+        assert set(cfg["training"]) == set(DEFAULT_TRAINING)
+        # The filled result is itself a valid file, so it can be saved with a checkpoint.
+        assert schema_errors(cfg, "train") == []
+        assert PolicyConfig.from_dict(cfg["model"]).to_dict() == cfg["model"]
+
+
+def test_paper_config_has_the_papers_values() -> None:
+    cfg = load_train_config("geohat_paper")
+    m, t = PolicyConfig.from_dict(cfg["model"]), cfg["training"]
+    assert (m.hidden_dim, m.vision.embed_dim, m.vision.patch_size, m.vision.pretrain_grid) == (
+        512,
+        768,
+        14,
+        37,
+    )
+    assert (m.vision.lora.rank, m.vision.lora.dropout, m.vision.freeze) == (16, 0.1, True)
+    assert (m.geometry.num_bands, m.fusion, m.geometry.input) == (4, "gated", "pointmap")
+    d = m.decoder
+    assert (d.num_blocks, d.num_heads, d.mlp_ratio, d.top_k, d.state_hidden_dim) == (
+        24,
+        8,
+        4.0,
+        64,
+        2048,
+    )
+    assert d.action_representation == "hybrid"
+    df = m.diffusion
+    assert (
+        df.num_train_timesteps,
+        df.num_inference_steps,
+        df.beta_schedule,
+        df.prediction_type,
+    ) == (100, 10, "squaredcos_cap_v2", "sample")
+    assert t["optimizer"]["lr"] == 1e-4 and t["optimizer"]["weight_decay"] == 1e-6
+    assert t["lr_scheduler"] == {"name": "cosine", "warmup_steps": 500}
+    assert (t["batch_size"], t["max_steps"], t["ema"]["power"]) == (64, 30000, 0.75)
+    assert (t["horizon"], t["n_action_steps"], t["crop_size"]) == (16, 8, 126)
+
+
+def test_name_resolves_inside_pipelines_train() -> None:
+    assert (pipelines_dir() / "train" / "geohat_cpu_tiny.yaml").is_file()
+    by_name = load_train_config("geohat_cpu_tiny")
+    by_path = load_train_config(pipelines_dir() / "train" / "geohat_cpu_tiny.yaml")
+    assert by_name == by_path
+    with pytest.raises(ConfigError, match="no train definition named 'nope'"):
+        load_train_config("nope")
+
+
+def _write(tmp_path: Path, data: dict) -> Path:
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_errors_name_the_file_and_the_key(tmp_path: Path) -> None:
+    path = _write(tmp_path, {"model": {"decoder": {"top_k": 0}}})
+    with pytest.raises(ConfigError) as err:
+        load_train_config(path)
+    assert str(path) in str(err.value) and "model/decoder/top_k" in str(err.value)
+
+    path = _write(tmp_path, {"model": {"fusion": "multiply"}})
+    with pytest.raises(ConfigError, match="model/fusion"):
+        load_train_config(path)
+
+    path = _write(tmp_path, {"model": {}, "training": {"optimiser": {}}})
+    with pytest.raises(ConfigError, match="optimiser"):
+        load_train_config(path)
+
+    # A constraint between keys the schema cannot express.
+    path = _write(tmp_path, {"model": {"hidden_dim": 100, "decoder": {"num_heads": 8}}})
+    with pytest.raises(ConfigError) as err:
+        load_train_config(path)
+    assert str(path) in str(err.value) and "model/hidden_dim" in str(err.value)
+
+    path = _write(tmp_path, {"model": {}, "training": {"horizon": 4, "n_action_steps": 8}})
+    with pytest.raises(ConfigError, match="n_action_steps"):
+        load_train_config(path)
+
+
+def test_defaults_fill_a_partial_file(tmp_path: Path) -> None:
+    path = _write(
+        tmp_path, {"model": {"decoder": {"num_blocks": 3}}, "training": {"ema": {"power": 0.5}}}
+    )
+    cfg = load_train_config(path)
+    assert cfg["model"]["decoder"]["num_blocks"] == 3
+    assert cfg["model"]["decoder"]["top_k"] == 64
+    assert cfg["training"]["ema"] == {**DEFAULT_TRAINING["ema"], "power": 0.5}
+    assert cfg["training"]["batch_size"] == 64
+
+
+def test_overrides_switch_the_ablations_and_are_validated() -> None:
+    cfg = load_train_config(
+        "geohat_cpu_tiny",
+        overrides={
+            "model.fusion": "addition",
+            "model.decoder.top_k": None,
+            "model.decoder.action_representation": "ordered_stream",
+            "model.geometry.input": "none",
+            "training.max_steps": 10,
+        },
+    )
+    m = PolicyConfig.from_dict(cfg["model"])
+    assert (m.fusion, m.decoder.top_k, m.decoder.action_representation, m.uses_geometry) == (
+        "addition",
+        None,
+        "ordered_stream",
+        False,
+    )
+    assert cfg["training"]["max_steps"] == 10
+    with pytest.raises(ConfigError, match="model/decoder/action_representation"):
+        load_train_config("geohat_cpu_tiny", overrides={"model.decoder.action_representation": "x"})
+
+
+def test_from_dict_rejects_unknown_keys_and_keeps_tuples_as_lists() -> None:
+    with pytest.raises(ConfigError, match="model/vision"):
+        PolicyConfig.from_dict({"vision": {"embed_dimension": 3}})
+    cfg = PolicyConfig.from_dict({"geometry": {"hidden_dims": [32, 16]}})
+    assert cfg.geometry.hidden_dims == (32, 16)
+    assert cfg.to_dict()["geometry"]["hidden_dims"] == [32, 16]
+    assert PolicyConfig.from_dict(None) == PolicyConfig()

@@ -1,0 +1,294 @@
+"""GeoHATPolicy end to end on real GeoHATDataset batches: loss, sampling, caching, ablations."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from geohat_data.dataset import GeoHATDataset
+from geohat_data.embodiment import Embodiment
+from geohat_data.policy import GeoHATPolicy, PolicyConfig, load_train_config
+from geohat_data.store.writer import EpisodeWriter
+from geohat_data.synthetic import synthetic_episode
+
+torch.set_num_threads(1)
+
+CAMERAS = {"head": {"height": 128, "width": 128}, "wrist": {"height": 128, "width": 128}}
+OBS_KEYS = ("rgb", "pointmap", "pointmap_valid", "state")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    emb = Embodiment.load("fetch_mshab")
+    path = tmp_path_factory.mktemp("policy") / "demo.zarr"
+    with EpisodeWriter(path, embodiment=emb, cameras=CAMERAS, task="t", source="synthetic") as w:
+        # 10 steps < horizon 16: windows near the end are padded.
+        for i, n in enumerate((30, 10, 24)):
+            ep = synthetic_episode(emb, n, seed=i)
+            # Smooth per-episode trajectories, as demonstrations are (synthetic_episode's are
+            # i.i.d. noise, which no policy should fit in a few hundred steps).
+            t = np.arange(n, dtype=np.float32)[:, None]
+            dims = np.arange(emb.action_dim, dtype=np.float32)[None]
+            ep.action[:] = 0.8 * np.sin(0.15 * t * (1 + dims / 13) + dims + 2.0 * i)
+            w.append(ep)
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(store: Path) -> GeoHATDataset:
+    return GeoHATDataset(store, split="all", horizon=16, random_crop=False)
+
+
+@pytest.fixture(scope="module")
+def batch(dataset: GeoHATDataset) -> dict[str, Any]:
+    # Windows at the end of episodes (padded) and in the middle.
+    idx = [0, 5, 25, 29, 30, 39, 45, 60]
+    return dataset.get_batch(idx)
+
+
+def tiny_cfg(**overrides: Any) -> PolicyConfig:
+    return PolicyConfig.from_dict(load_train_config("geohat_cpu_tiny", overrides)["model"])
+
+
+def make_policy(
+    dataset: GeoHATDataset, cfg: PolicyConfig | None = None, seed: int = 0
+) -> GeoHATPolicy:
+    torch.manual_seed(seed)
+    return GeoHATPolicy(
+        cfg or tiny_cfg(),
+        dataset.embodiment.state_dim,
+        len(dataset.arm_dims),
+        len(dataset.base_dims),
+        camera_names=tuple(dataset.cameras),
+        horizon=dataset.horizon,
+    )
+
+
+def obs_of(batch: dict[str, Any]) -> dict[str, Any]:
+    return {k: batch[k] for k in OBS_KEYS}
+
+
+def loss_with_seed(
+    policy: GeoHATPolicy, batch: dict[str, Any], seed: int = 0
+) -> dict[str, torch.Tensor]:
+    return policy.compute_loss(batch, generator=torch.Generator().manual_seed(seed))
+
+
+def test_loss_on_a_dataset_batch(dataset: GeoHATDataset, batch: dict[str, Any]) -> None:
+    assert batch["is_pad"].any() and not batch["is_pad"].all()
+    policy = make_policy(dataset)
+    out = loss_with_seed(policy, batch)
+    assert set(out) == {"loss", "loss_arm", "loss_base"}
+    assert all(v.ndim == 0 and torch.isfinite(v) for v in out.values())
+    torch.testing.assert_close(out["loss"], out["loss_arm"] + out["loss_base"])
+    out["loss"].backward()
+    # Backward reaches every trainable parameter; at init (DiT's zero output heads and AdaLN
+    # modulations) only the heads and the modulations receive non-zero gradients.
+    missing = [n for n, p in policy.named_parameters() if p.requires_grad and p.grad is None]
+    assert missing == []
+    assert policy.decoder.arm_out.weight.grad.abs().sum() > 0
+    assert policy.decoder.base_out.weight.grad.abs().sum() > 0
+    # At init the prediction is 0 whatever the noise; perturbed, the loss depends on it: the
+    # same generator seed gives the same noise and steps, another seed another loss.
+    with torch.no_grad():
+        for p in policy.decoder.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    ref = loss_with_seed(policy, batch)["loss"]
+    torch.testing.assert_close(loss_with_seed(policy, batch)["loss"], ref)
+    assert not torch.allclose(loss_with_seed(policy, batch, 1)["loss"], ref)
+
+
+def test_padded_steps_do_not_count(dataset: GeoHATDataset, batch: dict[str, Any]) -> None:
+    policy = make_policy(dataset)
+    # Non-zero output heads, so the prediction depends on its inputs.
+    with torch.no_grad():
+        for p in policy.decoder.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    ref = loss_with_seed(policy, batch)
+    pad = batch["is_pad"][..., None]
+    changed = dict(batch)
+    changed["action_arm"] = torch.where(
+        pad, torch.full_like(batch["action_arm"], 0.9), batch["action_arm"]
+    )
+    changed["action_base"] = torch.where(
+        pad, torch.full_like(batch["action_base"], -0.9), batch["action_base"]
+    )
+    out = loss_with_seed(policy, changed)
+    # The noisy inputs of padded steps changed, and causal attention keeps them from affecting
+    # earlier (real) steps, so the loss over real steps is identical.
+    torch.testing.assert_close(out["loss_arm"], ref["loss_arm"])
+    torch.testing.assert_close(out["loss_base"], ref["loss_base"])
+    real = dict(batch)
+    real["action_arm"] = torch.where(pad, batch["action_arm"], batch["action_arm"] * 0.5)
+    assert not torch.allclose(loss_with_seed(policy, real)["loss_arm"], ref["loss_arm"])
+
+
+def test_rgb_uint8_and_float_are_the_same_input(
+    store: Path, dataset: GeoHATDataset, batch: dict[str, Any]
+) -> None:
+    as_float = GeoHATDataset(store, split="all", horizon=16, random_crop=False, rgb_dtype="float32")
+    fbatch = as_float.get_batch([0, 5, 25, 29, 30, 39, 45, 60])
+    assert (
+        fbatch["rgb"]["head"].dtype == torch.float32 and batch["rgb"]["head"].dtype == torch.uint8
+    )
+    policy = make_policy(dataset)
+    torch.testing.assert_close(
+        loss_with_seed(policy, fbatch)["loss"], loss_with_seed(policy, batch)["loss"]
+    )
+    # ImageNet normalization happens inside: a raw image in [0, 1] gives mean ~ -mean/std.
+    x = policy._normalized_rgb(torch.zeros(1, 3, 14, 14, dtype=torch.uint8))
+    torch.testing.assert_close(
+        x[0, :, 0, 0], -torch.tensor([0.485, 0.456, 0.406]) / torch.tensor([0.229, 0.224, 0.225])
+    )
+
+
+def test_predict_action_shapes_determinism_and_cache_equivalence(
+    dataset: GeoHATDataset, batch: dict[str, Any]
+) -> None:
+    policy = make_policy(dataset)
+    with torch.no_grad():
+        for p in policy.decoder.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    policy.eval()
+    obs = obs_of(batch)
+    calls = []
+    handle = policy.backbone.register_forward_hook(lambda *a: calls.append(1))
+    cached = policy.predict_action(obs, generator=torch.Generator().manual_seed(7))
+    n_cached = len(calls)
+    recomputed = policy.predict_action(obs, generator=torch.Generator().manual_seed(7), cache=False)
+    n_recomputed = len(calls) - n_cached
+    handle.remove()
+    B = batch["state"].shape[0]
+    assert cached["action_arm"].shape == (B, 16, 11) and cached["action_base"].shape == (B, 16, 2)
+    assert cached["action_arm"].dtype == torch.float32
+    assert (n_cached, n_recomputed) == (1, 10)
+    torch.testing.assert_close(cached["action_arm"], recomputed["action_arm"], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(
+        cached["action_base"], recomputed["action_base"], atol=1e-6, rtol=1e-5
+    )
+    # Clipped x0 predictions keep actions inside the normalized range.
+    assert cached["action_arm"].abs().max() <= 1.0 + 1e-6
+    other = policy.predict_action(obs, generator=torch.Generator().manual_seed(8))
+    assert not torch.allclose(other["action_arm"], cached["action_arm"])
+
+
+def test_geometry_is_used_only_when_configured(
+    dataset: GeoHATDataset, batch: dict[str, Any]
+) -> None:
+    moved = dict(batch)
+    moved["pointmap"] = {k: v + 0.05 for k, v in batch["pointmap"].items()}
+    for geometry, should_change in (("pointmap", True), ("none", False)):
+        policy = make_policy(dataset, tiny_cfg(**{"model.geometry.input": geometry}))
+        with torch.no_grad():
+            for p in policy.decoder.parameters():
+                p.add_(torch.randn_like(p) * 0.05)
+        a = loss_with_seed(policy, batch)["loss"]
+        b = loss_with_seed(policy, moved)["loss"]
+        assert (not torch.allclose(a, b)) == should_change, geometry
+    assert make_policy(dataset, tiny_cfg(**{"model.geometry.input": "none"})).fourier is None
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"model.fusion": "addition"},
+        {"model.fusion": "concatenation"},
+        {"model.decoder.top_k": None},
+        {"model.decoder.top_k": 4},
+        {"model.decoder.action_representation": "single_stream"},
+        {"model.decoder.action_representation": "ordered_stream"},
+        {"model.camera_embedding": False, "model.diffusion.prediction_type": "epsilon"},
+    ],
+    ids=lambda o: ",".join(f"{k.split('.')[-1]}={v}" for k, v in o.items()),
+)
+def test_ablation_switches_train_and_sample(
+    dataset: GeoHATDataset, batch: dict[str, Any], overrides: dict[str, Any]
+) -> None:
+    policy = make_policy(dataset, tiny_cfg(**overrides))
+    out = loss_with_seed(policy, batch)
+    assert torch.isfinite(out["loss"])
+    out["loss"].backward()
+    policy.eval()
+    acts = policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0))
+    assert acts["action_arm"].shape == (8, 16, 11) and acts["action_base"].shape == (8, 16, 2)
+    assert torch.isfinite(acts["action_arm"]).all()
+
+
+def test_concatenation_doubles_the_visual_tokens(
+    dataset: GeoHATDataset, batch: dict[str, Any]
+) -> None:
+    gated = make_policy(dataset).encode_observation(batch)[0]
+    concat = make_policy(dataset, tiny_cfg(**{"model.fusion": "concatenation"})).encode_observation(
+        batch
+    )[0]
+    assert gated.shape == (8, 2 * 81, 64) and concat.shape == (8, 2 * 162, 64)
+
+
+def test_bad_observations_name_the_key(dataset: GeoHATDataset, batch: dict[str, Any]) -> None:
+    policy = make_policy(dataset)
+    obs = obs_of(batch)
+    no_wrist = {**obs, "rgb": {"head": obs["rgb"]["head"]}}
+    with pytest.raises(ValueError, match="observation\\['rgb'\\] has no camera 'wrist'"):
+        policy.predict_action(no_wrist)
+    channels_last = {**obs, "rgb": {k: v.permute(0, 2, 3, 1) for k, v in obs["rgb"].items()}}
+    with pytest.raises(ValueError, match="channels-first"):
+        policy.predict_action(channels_last)
+    with pytest.raises(ValueError, match="state must be \\(B, 31\\)"):
+        policy.predict_action({**obs, "state": obs["state"][:, :30]})
+    with pytest.raises(ValueError, match="action_arm"):
+        policy.compute_loss({**batch, "action_arm": batch["action_arm"][:, :8]})
+
+
+def test_init_args_rebuild_the_same_policy(dataset: GeoHATDataset, batch: dict[str, Any]) -> None:
+    policy = make_policy(dataset).eval()
+    rebuilt = GeoHATPolicy.from_init_args(copy.deepcopy(policy.init_args()), load_pretrained=False)
+    rebuilt.load_state_dict(policy.state_dict(), strict=True)
+    rebuilt.eval()
+    a = policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(3))
+    b = rebuilt.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a["action_arm"], b["action_arm"])
+
+
+def test_paper_config_instantiates_and_reports_parameter_counts() -> None:
+    cfg = PolicyConfig.from_dict(load_train_config("geohat_paper")["model"])
+    with torch.device("meta"):
+        policy = GeoHATPolicy(cfg, 31, 11, 2)
+    counts = policy.parameter_counts()
+    print("\nGeoHAT paper config parameter counts:")
+    for k, v in counts.items():
+        print(f"  {k:>14}: {v:>12,} ({v / 1e6:.2f}M)")
+    assert counts["backbone"] == 86_580_480  # DINOv2 ViT-B/14 as released
+    assert counts["lora"] == 12 * (16 * (768 + 3 * 768) + 16 * (768 + 768))
+    assert counts["fusion"] == 2 * 512 + 2
+    assert counts["visual_proj"] == 768 * 512 + 512
+    assert 1.2e6 < counts["fourier"] < 1.6e6  # paper: ~1.4M
+    assert 180e6 < counts["decoder"] < 200e6  # paper-sized decoder: ~190M
+    assert counts["trainable"] == counts["total"] - counts["backbone"]
+
+
+def test_tiny_config_overfits_a_fixed_batch(dataset: GeoHATDataset, batch: dict[str, Any]) -> None:
+    policy = make_policy(dataset)
+    opt = torch.optim.AdamW(policy.trainable_parameters(), lr=3e-3, weight_decay=0.0)
+    gen = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(200):
+        loss = policy.compute_loss(batch, generator=gen)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
+    print(f"\ntiny overfit: loss {first:.4f} -> {last:.5f} ({first / last:.0f}x) in 200 steps")
+    assert last < first / 10
+    # And sampling reproduces the memorized chunks.
+    policy.eval()
+    acts = policy.predict_action(obs_of(batch), generator=torch.Generator().manual_seed(0))
+    real = ~batch["is_pad"]
+    err_arm = (acts["action_arm"] - batch["action_arm"]).abs()[real].mean()
+    spread = (batch["action_arm"] - batch["action_arm"][real].mean(0)).abs()[real].mean()
+    assert err_arm < 0.5 * spread
