@@ -10,6 +10,9 @@ in this process (`workers=0`, one env) over the same seeds, which additionally b
 frames, turns depth into PointMaps, and writes and commits each episode to a zarr store. Both
 include building the env. The two alternate `--repeats` times and the best of each is kept, so
 a burst of load from other processes hurts neither side more. Target: overhead <= 10 %.
+
+On a GPU machine, ``--gpu-envs 64`` instead measures `collect` over a batch of 64 envs in the
+ManiSkill GPU sim (one process, partial resets) and prints its steps/s.
 """
 
 from __future__ import annotations
@@ -58,12 +61,17 @@ def bare_stepping(spec: RolloutSpec, seeds: list[int]) -> tuple[int, float]:
     return steps, time.perf_counter() - t0
 
 
-def collected(spec: RolloutSpec, episodes: int) -> tuple[int, float, int]:
+def collected(spec: RolloutSpec, episodes: int, num_envs: int = 1) -> tuple[int, float, int]:
     """(env steps, wall s, episodes committed) of `collect` writing a fresh store."""
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         report = collect(
-            spec, Path(tmp) / "bench.zarr", episodes=episodes, workers=0, progress=False
+            spec,
+            Path(tmp) / "bench.zarr",
+            episodes=episodes,
+            workers=0,
+            num_envs=num_envs,
+            progress=False,
         )
         return report.env_steps, time.perf_counter() - t0, report.committed
 
@@ -73,8 +81,19 @@ def main() -> None:
     ap.add_argument("--task", default="builtin_pick_cube")
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--gpu-envs", type=int, default=0, help="GPU machines: batch this many envs")
     args = ap.parse_args()
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
+
+    if args.gpu_envs:
+        spec = rollout_spec_for_task(get_task(args.task), sim_backend="gpu")
+        episodes = max(args.episodes, 2 * args.gpu_envs)
+        steps, wall, committed = collected(spec, episodes, num_envs=args.gpu_envs)
+        print(
+            f"collect, GPU sim, {args.gpu_envs} envs: {steps} steps in {wall:.1f} s, "
+            f"{steps / wall:.1f} steps/s, {committed} episodes committed"
+        )
+        return
 
     spec = rollout_spec_for_task(get_task(args.task))
     seeds = list(range(args.episodes))  # collect's seeds for shard 0 of 1, seed_start 0
