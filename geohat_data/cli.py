@@ -83,9 +83,9 @@ def validate(path: Path, as_json: bool, no_images: bool) -> None:
 )
 @click.option(
     "--config",
-    default="maniskill_h5",
-    show_default=True,
-    help="Conversion definition: a name under pipelines/convert/ or a YAML path.",
+    default=None,
+    help="Conversion definition: for .h5 a name under pipelines/convert/ (default maniskill_h5), "
+    "for ROS bags a topic map under pipelines/real/ (default airbot_woosh); or a YAML path.",
 )
 @click.option(
     "--camera",
@@ -112,26 +112,77 @@ def validate(path: Path, as_json: bool, no_images: bool) -> None:
 @click.option(
     "--no-clip-actions", is_flag=True, help="Store actions as recorded, not clipped to [-1, 1]."
 )
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    help="ROS bags: processes decoding recordings while this one writes (default: cores - 1, "
+    "at least 1; 1: decode and write in this process).",
+)
+@click.option(
+    "--full-hash",
+    is_flag=True,
+    help="ROS bags: identify recordings by a hash of every byte (default: a sampled hash).",
+)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def convert(
     inputs: tuple[Path, ...],
     out: Path,
     task: str | None,
-    config: str,
+    config: str | None,
     camera_map: tuple[str, ...],
     keep_failed: bool,
     no_truncate: bool,
     privileged_extras: tuple[str, ...],
     zero_head_actions: bool,
     no_clip_actions: bool,
+    workers: int | None,
+    full_hash: bool,
     no_progress: bool,
 ) -> None:
     """Convert recordings into a dataset. INPUTS: ManiSkill RecordEpisode / MS-HAB .h5 files
-    (each with its .json sidecar beside it)."""
+    (each with its .json sidecar beside it), or ROS bags: folders of recordings (one per
+    episode), ROS1 .bag files, ROS2 bag folders, .db3 or .mcap files. Bags are aligned on the
+    embodiment's control grid by the topic map (`inspect-bag` lists a bag's topics)."""
     from geohat_data.config import ConfigError
     from geohat_data.sources.maniskill_h5 import H5ConvertError, convert_h5
     from geohat_data.store.lock import StoreLockedError
     from geohat_data.store.reader import StoreError
+
+    bag_inputs = [p for p in inputs if p.suffix != ".h5"]
+    if bag_inputs:
+        h5_only = {
+            "--camera": camera_map,
+            "--keep-failed": keep_failed,
+            "--no-truncate": no_truncate,
+            "--privileged-extra": privileged_extras,
+            "--zero-head-actions": zero_head_actions,
+            "--no-clip-actions": no_clip_actions,
+        }
+        given = [flag for flag, value in h5_only.items() if value]
+        if len(bag_inputs) != len(inputs):
+            _fail("convert .h5 recordings and ROS bags in separate calls (different embodiments)")
+        for path in bag_inputs:
+            if path.is_file() and path.suffix not in (".bag", ".db3", ".mcap"):
+                _fail(f"{path}: not a recording (.h5, .bag, .db3, .mcap or a folder of bags)")
+        if given:
+            _fail(f"{', '.join(given)}: only for .h5 recordings, not ROS bags")
+        from geohat_data.sources.bags import BagConvertError, convert_bags
+
+        try:
+            report = convert_bags(
+                bag_inputs,
+                out,
+                config=config,
+                task=task,
+                workers=workers,
+                progress=not no_progress,
+                full_hash=full_hash,
+            )
+        except (BagConvertError, ConfigError, StoreError, StoreLockedError) as exc:
+            _fail(str(exc))
+        click.echo(report.summary())
+        sys.exit(1 if report.failed else 0)
 
     overrides: dict = {}
     if camera_map:
@@ -151,8 +202,6 @@ def convert(
         overrides["clip_actions"] = False
     failed = 0
     for path in inputs:
-        if path.suffix != ".h5":
-            _fail(f"{path}: not an .h5 recording (ROS bag conversion is not available yet)")
         try:
             report = convert_h5(
                 path, out, task=task, config=config, progress=not no_progress, **overrides
@@ -165,6 +214,43 @@ def convert(
         if report.converted == 0 and report.skipped_existing == 0:
             click.echo(f"warning: {path}: no episode was converted (see the skips above)", err=True)
     sys.exit(1 if failed else 0)
+
+
+@main.command("inspect-bag")
+@click.argument("path", type=click.Path(exists=True, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
+@click.option(
+    "--gap-s",
+    type=float,
+    default=None,
+    help="Report intervals without messages longer than this (default: max(0.1 s, 5 periods)).",
+)
+def inspect_bag(path: Path, as_json: bool, gap_s: float | None) -> None:
+    """List the topics of the recording(s) at PATH (a .bag, a ROS2 bag folder, a .db3 / .mcap
+    file, or a folder of recordings): message type, count, rate, jitter, clock (header stamps or
+    bag time) and gaps, to write a topic map for `convert --config`."""
+    from geohat_data.sources.bags import (
+        BagError,
+        find_recordings,
+        format_inspect,
+        inspect_recording,
+    )
+
+    recordings, problems = find_recordings([path])
+    if not recordings:
+        _fail(f"{path}: no recordings found" + "".join(f"; {p}" for p in problems))
+    results, failed = [], 0
+    for rec in recordings:
+        try:
+            results.append(inspect_recording(rec, gap_s=gap_s))
+        except BagError as exc:
+            click.echo(f"error: {exc}", err=True)
+            failed += 1
+    if as_json:
+        click.echo(json.dumps(results, indent=2))
+    else:
+        click.echo("\n\n".join(format_inspect(r) for r in results))
+    sys.exit(1 if failed or problems else 0)
 
 
 @main.command()
@@ -409,39 +495,6 @@ def collect(
     sys.exit(1 if failed else 0)
 
 
-@main.command()
-@click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option("--episode", "-e", type=int, default=0, show_default=True, help="Episode index.")
-@click.option(
-    "-o",
-    "--out",
-    "out_dir",
-    type=click.Path(path_type=Path),
-    default=Path("views"),
-    show_default=True,
-    help="Folder for the MP4 and the PNG.",
-)
-@click.option("--fps", type=int, default=None, help="Video frame rate (default: the control rate).")
-@click.option(
-    "--sheet-steps",
-    type=int,
-    default=8,
-    show_default=True,
-    help="Steps shown in the contact sheet.",
-)
-def view(path: Path, episode: int, out_dir: Path, fps: int | None, sheet_steps: int) -> None:
-    """Render episode N of the dataset at PATH: an MP4 of both cameras (RGB and coloured
-    PointMap depth) and a PNG contact sheet (RGB, depth, validity, action dims over time)."""
-    from geohat_data.store.reader import StoreError
-    from geohat_data.view import render_episode
-
-    try:
-        out = render_episode(path, episode, out_dir, fps=fps, sheet_steps=sheet_steps)
-    except (StoreError, IndexError) as exc:
-        _fail(str(exc))
-    click.echo(f"video: {out['video']}\ncontact sheet: {out['sheet']}")
-
-
 @main.command("train-expert")
 @click.option("--task", "task_name", required=True, help="A task from `geohat-data tasks`.")
 @click.option("--algo", type=click.Choice(["ppo", "sac"]), default="ppo", show_default=True)
@@ -500,6 +553,39 @@ def train_expert_cmd(
         f"saved {path} (+ {path.with_suffix('.json').name}); success rate over "
         f"{eval_episodes} unseen seeds: {rate}"
     )
+
+
+@main.command()
+@click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--episode", "-e", type=int, default=0, show_default=True, help="Episode index.")
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=Path("views"),
+    show_default=True,
+    help="Folder for the MP4 and the PNG.",
+)
+@click.option("--fps", type=int, default=None, help="Video frame rate (default: the control rate).")
+@click.option(
+    "--sheet-steps",
+    type=int,
+    default=8,
+    show_default=True,
+    help="Steps shown in the contact sheet.",
+)
+def view(path: Path, episode: int, out_dir: Path, fps: int | None, sheet_steps: int) -> None:
+    """Render episode N of the dataset at PATH: an MP4 of both cameras (RGB and coloured
+    PointMap depth) and a PNG contact sheet (RGB, depth, validity, action dims over time)."""
+    from geohat_data.store.reader import StoreError
+    from geohat_data.view import render_episode
+
+    try:
+        out = render_episode(path, episode, out_dir, fps=fps, sheet_steps=sheet_steps)
+    except (StoreError, IndexError) as exc:
+        _fail(str(exc))
+    click.echo(f"video: {out['video']}\ncontact sheet: {out['sheet']}")
 
 
 @main.command()

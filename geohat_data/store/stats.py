@@ -23,8 +23,9 @@ def pointmap_accumulator(pointmap: np.ndarray, valid: np.ndarray) -> dict[str, n
     """Mergeable summary of one episode's valid points: count, moments (3, 4) = per axis
     [sum, sum of squares, min, max], histogram (3, bins)."""
     # (3, n): per-axis reductions over contiguous rows are several times faster than axis-0
-    # reductions of an (n, 3) array.
-    pts = np.ascontiguousarray(pointmap[valid].T)
+    # reductions of an (n, 3) array; np.compress gathers ~6x faster than boolean indexing.
+    flat = np.asarray(pointmap).reshape(-1, 3)
+    pts = np.ascontiguousarray(np.compress(np.asarray(valid).reshape(-1), flat, axis=0).T)
     count = np.int64(pts.shape[1])
     moments = np.zeros((3, 4), dtype=np.float64)
     hist = np.zeros((3, POINTMAP_HIST_BINS), dtype=np.int64)
@@ -36,9 +37,11 @@ def pointmap_accumulator(pointmap: np.ndarray, valid: np.ndarray) -> dict[str, n
         moments[:, 3] = pts.max(axis=1)
         lo, hi = POINTMAP_HIST_RANGE
         scaled = (pts - np.float32(lo)) * np.float32(POINTMAP_HIST_BINS / (hi - lo))
-        idx = np.clip(scaled, 0, POINTMAP_HIST_BINS - 1).astype(np.intp)
-        for axis in range(3):
-            hist[axis] = np.bincount(idx[axis], minlength=POINTMAP_HIST_BINS)
+        np.clip(scaled, 0, POINTMAP_HIST_BINS - 1, out=scaled)
+        # One bincount over the three axes' bins laid end to end.
+        idx = scaled.astype(np.int32)
+        idx += (np.arange(3, dtype=np.int32) * POINTMAP_HIST_BINS)[:, None]
+        hist[:] = np.bincount(idx.ravel(), minlength=3 * POINTMAP_HIST_BINS).reshape(3, -1)
     else:
         moments[:, 2] = np.inf
         moments[:, 3] = -np.inf

@@ -1,0 +1,370 @@
+"""Find recordings, identify them by content, open them with rosbags' AnyReader, stream the raw
+messages of chosen topics, and inspect a recording's topics (types, rates, gaps).
+
+A recording is one episode: a ROS1 `.bag` (or the parts of a split bag), a ROS2 bag folder
+(`metadata.yaml` + `.db3` / `.mcap`), or a single `.db3` / `.mcap` file. Split ROS1 bags are
+recognised by rosbag's own naming, `<prefix>_<YYYY-MM-DD-HH-MM-SS>_<n>.bag`: parts with the same
+prefix and timestamp form one recording, in order of n. Every error names the file and, where
+one is involved, the topic.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from collections import defaultdict
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geohat_data.sources.bags.decode import stamp_from_raw
+
+NS = 1_000_000_000
+HEADER_TYPE = "std_msgs/msg/Header"
+_SPLIT_PART = re.compile(r"^(?P<prefix>.+_\d{4}-\d{2}-\d{2}-\d{2}-\d{2}-\d{2})_(?P<n>\d+)\.bag$")
+_ROS2_FILES = (".db3", ".mcap")
+# Sampled content identity: per file its size, the first and last MiB and 16 spaced blocks.
+_EDGE_BYTES = 1 << 20
+_SAMPLE_BLOCKS = 16
+_SAMPLE_BYTES = 1 << 16
+
+
+class BagError(Exception):
+    """A recording cannot be converted; the message names the file and, if any, the topic."""
+
+    def __init__(self, path: str | Path, message: str, topic: str | None = None) -> None:
+        self.path = str(path)
+        self.topic = topic
+        self.reason = message
+        where = f"{self.path}: topic {topic}" if topic else self.path
+        super().__init__(f"{where}: {message}")
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One episode's files. kind: "ros1" (one or more .bag parts), "ros2" (a bag folder or a
+    single .db3 / .mcap file)."""
+
+    name: str
+    paths: tuple[Path, ...]
+    kind: str
+
+    @property
+    def path(self) -> Path:
+        """The path that names the recording (first part, folder or file)."""
+        return self.paths[0]
+
+    @property
+    def storage(self) -> str:
+        if self.kind == "ros1":
+            return "ros1"
+        p = self.paths[0]
+        if p.is_dir():
+            suffixes = {f.suffix for f in p.iterdir()}
+            if ".mcap" in suffixes or any(f.name.endswith(".mcap.zstd") for f in p.iterdir()):
+                return "ros2-mcap"
+            return "ros2-sqlite3"
+        return "ros2-mcap" if p.suffix == ".mcap" else "ros2-sqlite3"
+
+    def files(self) -> list[Path]:
+        """Every file whose content makes up the recording, in a fixed order."""
+        out: list[Path] = []
+        for p in self.paths:
+            out.extend(sorted(f for f in p.iterdir() if f.is_file()) if p.is_dir() else [p])
+        return out
+
+    def size_bytes(self) -> int:
+        return sum(f.stat().st_size for f in self.files())
+
+
+def _is_ros2_dir(path: Path) -> bool:
+    return path.is_dir() and (path / "metadata.yaml").is_file()
+
+
+def find_recordings(inputs: Sequence[str | Path]) -> tuple[list[Recording], list[BagError]]:
+    """Recordings under `inputs` (files, bag folders or folders of recordings, searched
+    recursively), sorted by path; plus problems found on the way (e.g. an unfinished
+    `.bag.active`). A ROS2 bag folder is one recording; its storage files are not searched."""
+    found: list[Recording] = []
+    problems: list[BagError] = []
+    for raw in inputs:
+        path = Path(raw).expanduser()
+        if not path.exists():
+            problems.append(BagError(path, "no such file or folder"))
+            continue
+        _collect(path.resolve(), found, problems, top=True)
+    found.sort(key=lambda r: str(r.path))
+    return found, problems
+
+
+def _collect(path: Path, found: list[Recording], problems: list[BagError], top: bool) -> None:
+    if path.is_file():
+        if path.suffix == ".bag":
+            found.append(Recording(path.stem, (path,), "ros1"))
+        elif path.suffix in _ROS2_FILES:
+            found.append(Recording(path.stem, (path,), "ros2"))
+        elif path.name.endswith(".bag.active"):
+            problems.append(
+                BagError(
+                    path,
+                    "unfinished ROS1 recording (.bag.active): run `rosbag reindex` "
+                    "and rename it to .bag",
+                )
+            )
+        elif top:
+            problems.append(BagError(path, "not a bag (.bag, .db3, .mcap or a ROS2 bag folder)"))
+        return
+    if _is_ros2_dir(path):
+        found.append(Recording(path.name, (path,), "ros2"))
+        return
+    if (path / "zarr.json").is_file():  # a dataset (e.g. the output) inside the input folder
+        return
+    entries = sorted(path.iterdir())
+    split: dict[str, list[tuple[int, Path]]] = defaultdict(list)
+    for entry in entries:
+        m = _SPLIT_PART.match(entry.name) if entry.is_file() else None
+        if m:
+            split[m.group("prefix")].append((int(m.group("n")), entry))
+    in_split: set[Path] = set()
+    for prefix, parts in split.items():
+        parts.sort()
+        paths = tuple(p for _, p in parts)
+        in_split.update(paths)
+        found.append(Recording(Path(prefix).name, paths, "ros1"))
+    for entry in entries:
+        if entry in in_split or entry.name.startswith("."):
+            continue
+        _collect(entry, found, problems, top=False)
+
+
+# -------------------------------------------------------------------------------- identity
+def recording_digest(recording: Recording, *, full: bool = False) -> str:
+    """Content identity of a recording (independent of its file and folder names).
+
+    By default a sample of each file (its size, the first and last MiB and 16 evenly spaced
+    64 KiB blocks): different recordings differ within their first MiB (headers, stamps), and
+    hashing whole multi-GB bags would cost as much as converting them. `full` hashes every byte.
+    """
+    sha = hashlib.sha256()
+    for f in recording.files():
+        size = f.stat().st_size
+        sha.update(f"size={size};".encode())
+        with open(f, "rb") as fh:
+            if full or size <= 2 * _EDGE_BYTES + _SAMPLE_BLOCKS * _SAMPLE_BYTES:
+                for block in iter(lambda fh=fh: fh.read(1 << 24), b""):
+                    sha.update(block)
+                continue
+            sha.update(fh.read(_EDGE_BYTES))
+            for i in range(_SAMPLE_BLOCKS):
+                fh.seek(_EDGE_BYTES + (size - 2 * _EDGE_BYTES) * i // _SAMPLE_BLOCKS)
+                sha.update(fh.read(_SAMPLE_BYTES))
+            fh.seek(size - _EDGE_BYTES)
+            sha.update(fh.read(_EDGE_BYTES))
+    return ("sha256-full:" if full else "sha256:") + sha.hexdigest()[:24]
+
+
+# --------------------------------------------------------------------------------- reading
+@contextmanager
+def open_reader(recording: Recording) -> Iterator[Any]:
+    """An open `rosbags.highlevel.AnyReader`; failures become BagError naming the file.
+
+    Bags without embedded message definitions (rosbag2 before Iron wrote none) are read with the
+    standard ROS2 Humble / ROS1 Noetic types."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    store = Stores.ROS1_NOETIC if recording.kind == "ros1" else Stores.ROS2_HUMBLE
+    try:
+        reader = AnyReader(list(recording.paths), default_typestore=get_typestore(store))
+        reader.open()
+    except Exception as exc:  # rosbags raises several types (and sqlite/zstd errors)
+        raise BagError(recording.path, f"cannot open ({_describe(exc)})") from exc
+    try:
+        yield reader
+    finally:
+        # Closing a damaged bag must not hide the error that stopped reading it.
+        with suppress(Exception):
+            reader.close()
+
+
+def _describe(exc: BaseException) -> str:
+    text = " ".join(str(a) for a in exc.args) if exc.args else ""
+    return f"{type(exc).__name__}: {text}".rstrip(": ")
+
+
+def is_ros1(reader: Any) -> bool:
+    return not reader.is2
+
+
+def has_header(reader: Any, msgtype: str) -> bool:
+    """Whether a message type's first field is a std_msgs/Header (per the bag's own types)."""
+    fields = reader.typestore.fielddefs.get(msgtype)
+    if not fields or not fields[1]:
+        return False
+    first = fields[1][0]
+    return first[0] == "header" and HEADER_TYPE in repr(first[1])
+
+
+def topic_table(reader: Any) -> dict[str, tuple[str | None, int]]:
+    """topic -> (message type or None if mixed, message count from the bag's metadata/index)."""
+    return {name: (info.msgtype, int(info.msgcount)) for name, info in reader.topics.items()}
+
+
+def resolve_topic(available: dict[str, Any], candidates: str | Sequence[str] | None) -> str | None:
+    """The first candidate topic present in the bag (a map may list ROS1 and ROS2 names)."""
+    if candidates is None:
+        return None
+    for name in [candidates] if isinstance(candidates, str) else candidates:
+        if name in available:
+            return name
+    return None
+
+
+def iter_raw(
+    reader: Any, recording: Recording, topics: Sequence[str]
+) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, bag time ns, raw bytes) of the given topics in bag-time order; a read failure
+    (truncated chunk, corrupt database) becomes a BagError naming the file and the last topic."""
+    conns = [c for c in reader.connections if c.topic in set(topics)]
+    last_topic: str | None = None
+    try:
+        for conn, bag_ns, raw in reader.messages(connections=conns):
+            last_topic = conn.topic
+            yield conn.topic, int(bag_ns), raw
+    except BagError:
+        raise
+    except Exception as exc:
+        where = f" after a message on {last_topic}" if last_topic else ""
+        raise BagError(
+            recording.path,
+            f"reading failed{where} ({_describe(exc)}); the bag is truncated or corrupt",
+        ) from exc
+
+
+def check_counts(recording: Recording, expected: dict[str, int], read: dict[str, int]) -> None:
+    """Raise if a topic yielded other than the count the bag's metadata lists (a ROS2 folder
+    whose metadata.yaml disagrees with its storage reads as 0 messages, not as an error)."""
+    for topic, n_meta in expected.items():
+        n_read = read.get(topic, 0)
+        if n_read != n_meta:
+            raise BagError(
+                recording.path,
+                f"the bag's metadata lists {n_meta} messages but its storage yielded {n_read}: "
+                "metadata and storage disagree (edited metadata.yaml, QoS profiles that differ "
+                "from the storage's, or an interrupted recording); `ros2 bag reindex` rebuilds "
+                "the metadata",
+                topic,
+            )
+
+
+# --------------------------------------------------------------------------------- inspect
+def inspect_recording(recording: Recording, *, gap_s: float | None = None) -> dict[str, Any]:
+    """Topics of a recording with type, count, rate, jitter, messages missing at the median
+    rate (dropped frames), stamp source and gaps (one full read).
+
+    A gap is an interval between consecutive messages longer than `gap_s`, default
+    max(0.1 s, 5 median periods). Times are header stamps where the type has a header and
+    they are non-zero, else bag time.
+    """
+    with open_reader(recording) as reader:
+        table = topic_table(reader)
+        ros1 = is_ros1(reader)
+        headered = {c.topic: has_header(reader, c.msgtype) for c in reader.connections}
+        bag_times: dict[str, list[int]] = defaultdict(list)
+        stamps: dict[str, list[int]] = defaultdict(list)
+        for topic, bag_ns, raw in iter_raw(reader, recording, list(table)):
+            bag_times[topic].append(bag_ns)
+            if headered.get(topic):
+                try:
+                    stamps[topic].append(stamp_from_raw(raw, ros1))
+                except Exception:  # a too-short message: fall back to bag time
+                    stamps[topic].append(0)
+        start_ns, end_ns = int(reader.start_time), int(reader.end_time)
+    topics = []
+    for topic in sorted(table):
+        msgtype, n_meta = table[topic]
+        bags = np.asarray(bag_times.get(topic, []), dtype=np.int64)
+        st = np.asarray(stamps.get(topic, []), dtype=np.int64)
+        use_header = st.size == bags.size and st.size > 0 and np.all(st > 0)
+        times = np.sort(st if use_header else bags)
+        entry: dict[str, Any] = {
+            "topic": topic,
+            "type": msgtype,
+            "count": int(bags.size),
+            "count_in_metadata": n_meta,
+            "time_source": "header" if use_header else "bag",
+        }
+        if times.size >= 2:
+            diffs = np.diff(times) / NS
+            period = float(np.median(diffs))
+            threshold = gap_s if gap_s is not None else max(0.1, 5.0 * period)
+            big = np.flatnonzero(diffs > threshold)
+            entry.update(
+                {
+                    "rate_hz": round((times.size - 1) / ((times[-1] - times[0]) / NS), 3)
+                    if times[-1] > times[0]
+                    else None,
+                    "median_period_ms": round(period * 1000, 3),
+                    # messages missing at the median rate (dropped frames for a camera)
+                    "missing_estimate": int(
+                        np.clip(np.rint(diffs / period) - 1, 0, None).sum() if period > 0 else 0
+                    ),
+                    "jitter_ms": round(float(np.std(diffs)) * 1000, 3),
+                    "first_s": round((int(times[0]) - start_ns) / NS, 3),
+                    "last_s": round((int(times[-1]) - start_ns) / NS, 3),
+                    "gap_threshold_s": round(threshold, 3),
+                    "gaps": [
+                        {
+                            "at_s": round((int(times[i]) - start_ns) / NS, 3),
+                            "length_s": round(float(diffs[i]), 3),
+                        }
+                        for i in big
+                    ],
+                }
+            )
+            if use_header:
+                entry["header_minus_bag_ms"] = round(float(np.median(st - bags)) / 1e6, 3)
+        topics.append(entry)
+    return {
+        "path": str(recording.path),
+        "name": recording.name,
+        "storage": recording.storage,
+        "files": [str(f) for f in recording.paths],
+        "start_time_ns": start_ns,
+        "duration_s": round(max(0, end_ns - start_ns) / NS, 3),
+        "topics": topics,
+    }
+
+
+def format_inspect(info: dict[str, Any]) -> str:
+    """A table of `inspect_recording`'s result for the terminal."""
+    lines = [
+        f"{info['path']} ({info['storage']}), {info['duration_s']} s, {len(info['topics'])} topics"
+    ]
+    width = max([len(t["topic"]) for t in info["topics"]] + [5])
+    lines.append(
+        f"  {'topic':<{width}}  {'type':<34} {'count':>6} {'rate Hz':>8} {'jitter ms':>9} "
+        f"{'missing':>7} {'clock':>6}  gaps"
+    )
+    for t in info["topics"]:
+        rate = t.get("rate_hz")
+        gaps = t.get("gaps", [])
+        gap_text = (
+            f"{len(gaps)} > {t['gap_threshold_s']} s (longest {max(g['length_s'] for g in gaps)} s"
+            f" at {gaps[0]['at_s']} s)"
+            if gaps
+            else "-"
+        )
+        count = str(t["count"])
+        if t["count"] != t["count_in_metadata"]:
+            count += f" (metadata {t['count_in_metadata']})"
+        lines.append(
+            f"  {t['topic']:<{width}}  {str(t['type']):<34} {count:>6} "
+            f"{f'{rate:.2f}' if rate else '-':>8} {t.get('jitter_ms', '-'):>9} "
+            f"{t.get('missing_estimate', '-'):>7} {t['time_source']:>6}  {gap_text}"
+        )
+    return "\n".join(lines)
