@@ -20,8 +20,8 @@ def _fail(message: str, code: int = 2) -> None:
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="geohat-data")
 def main() -> None:
-    """Datasets for GeoHAT: collect expert demonstrations, convert recordings, inspect and
-    validate zarr datasets, and load training windows."""
+    """Datasets and training for GeoHAT: collect expert demonstrations, convert recordings,
+    inspect and validate zarr datasets, train the policy and evaluate it in simulation."""
 
 
 @main.command()
@@ -615,6 +615,17 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     except (MergeError, StoreError, StoreLockedError) as exc:
         _fail(str(exc))
     click.echo(report.summary())
+
+
+def _register_training_commands() -> None:
+    # Their module imports only click at load time; torch and Lightning load when they run.
+    from geohat_data.training.cli import evaluate_cmd, train_cmd
+
+    main.add_command(train_cmd, "train")
+    main.add_command(evaluate_cmd, "evaluate")
+
+
+_register_training_commands()
 
 
 if __name__ == "__main__":

@@ -34,6 +34,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
         ["tasks"],
         ["collect"],
         ["train-expert"],
+        ["inspect-bag"],
+        ["train"],
+        ["evaluate"],
     ],
 )
 def test_every_command_has_help(command: list[str]) -> None:

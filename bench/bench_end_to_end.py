@@ -1,0 +1,225 @@
+"""The end-to-end measure: collect demonstrations of a built-in pick task, train the CPU config
+for the steps that fit in a time budget, evaluate on unseen seeds; the same for the no-geometry
+ablation (the baseline of the same run). Run by hand, not in CI.
+
+Run: ``.venv/bin/python bench/bench_end_to_end.py [--demos 200] [--minutes 30] [--episodes 50]
+[--runs 1] [--workdir bench_e2e] [--workers 2] [--config geohat_cpu_tiny]``;
+a smoke run: ``--demos 4 --minutes 1 --episodes 2``.
+
+Steps (each resumable: rerunning with the same --workdir reuses what is done):
+1. `collect` --demos successful episodes of --task (scripted expert, both RGB-D cameras).
+2. Per variant (GeoHAT; `model.geometry.input=none`): a short calibration run measures the
+   seconds per step, the step budget = --minutes of training at that speed (the cosine schedule
+   spans it), then `train` up to that step (stopped at 1.2 x --minutes in any case).
+3. `evaluate` the EMA policy on --episodes unseen seeds per run (predict 16, execute 8).
+
+--set KEY=VALUE overrides the config for both variants (e.g. a learning rate for the short
+CPU budget). Prints per variant: steps, training time, final losses, success rate (mean +- std over runs),
+and the expert's own success rate during collection as the reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+VARIANTS = {
+    "geohat": {},
+    "no_geometry": {"model.geometry.input": "none"},
+}
+
+
+def _train_variant(
+    name: str, overrides: dict[str, Any], store: Path, args: argparse.Namespace, work: Path
+) -> dict[str, Any]:
+    from geohat_data.training import train
+
+    sets = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        parsed = yaml.safe_load(value)
+        if isinstance(parsed, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            with contextlib.suppress(ValueError):
+                parsed = float(parsed)
+        sets[key] = parsed
+    common = {
+        "overrides": {**sets, **overrides} or None,
+        "progress": not args.no_progress,
+        "cache_dir": work / "cache",
+    }
+    if args.batch_size:
+        common["batch_size"] = args.batch_size
+    run_dir = work / f"train_{name}"
+    plan_file = run_dir / "bench_plan.json"
+    if plan_file.exists():
+        plan = json.loads(plan_file.read_text())
+    else:
+        calib = train(
+            store,
+            args.config,
+            work / f"calibrate_{name}",
+            max_steps=args.calib_steps,
+            final_validation=False,
+            **common,
+        )
+        sps = calib.samples_per_s or 1.0
+        batch = args.batch_size or _config_batch(args.config)
+        s_per_step = batch / sps
+        # Validation every val_every_steps costs a few batches more; 5 % covers it at CPU sizes.
+        steps = max(args.calib_steps + 1, int(0.95 * args.minutes * 60 / s_per_step))
+        plan = {"seconds_per_step": s_per_step, "max_steps": steps}
+        run_dir.mkdir(parents=True, exist_ok=True)
+        plan_file.write_text(json.dumps(plan))
+    print(
+        f"[{name}] {plan['seconds_per_step']:.3f} s/step -> {plan['max_steps']} steps "
+        f"in ~{args.minutes:g} min"
+    )
+    t = time.perf_counter()
+    result = train(
+        store,
+        args.config,
+        run_dir,
+        max_steps=plan["max_steps"],
+        max_time_s=1.2 * args.minutes * 60,
+        **common,
+    )
+    print(f"[{name}] {result.summary()}")
+    return {
+        "train": result.to_dict() | {"loss_history": None},
+        "plan": plan,
+        "train_wall_s": time.perf_counter() - t,
+        "checkpoint": result.checkpoint,
+    }
+
+
+def _config_batch(config: str) -> int:
+    from geohat_data.policy import load_train_config
+
+    return int(load_train_config(config)["training"]["batch_size"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="builtin_pick_cube")
+    ap.add_argument("--demos", type=int, default=200)
+    ap.add_argument("--minutes", type=float, default=30.0, help="Training time per variant.")
+    ap.add_argument("--episodes", type=int, default=50, help="Evaluation episodes per run.")
+    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--config", default="geohat_cpu_tiny")
+    ap.add_argument("--batch-size", type=int, default=None)
+    ap.add_argument("--calib-steps", type=int, default=20)
+    ap.add_argument("--workers", type=int, default=2, help="Collection / evaluation processes.")
+    ap.add_argument("--workdir", type=Path, default=Path("bench_e2e"))
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="Comma-separated subset.")
+    ap.add_argument("--videos", type=int, default=2, help="Evaluation videos per variant.")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="Config override for both variants, e.g. training.optimizer.lr=1e-3.",
+    )
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args()
+    logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
+    warnings.filterwarnings("ignore", module="lightning")
+
+    from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.training import evaluate
+
+    work = args.workdir
+    work.mkdir(parents=True, exist_ok=True)
+    task = get_task(args.task)
+    store = work / f"{task.name}.zarr"
+    t = time.perf_counter()
+    report = collect(
+        rollout_spec_for_task(task),
+        store,
+        episodes=args.demos,
+        workers=args.workers,
+        progress=not args.no_progress,
+    )
+    print(f"[collect] {report.summary()} ({time.perf_counter() - t:.0f} s)")
+    from geohat_data.store.reader import open_store
+
+    collection = open_store(store).attrs.get("collection", {})
+    attempts, failures = collection.get("attempts", 0), collection.get("failures", 0)
+    expert_rate = (attempts - failures) / attempts if attempts else None
+
+    results: dict[str, Any] = {
+        "task": task.name,
+        "demos": args.demos,
+        "minutes": args.minutes,
+        "sets": args.set,
+        "expert_success_rate": expert_rate,
+        "variants": {},
+    }
+    for name in [v for v in args.variants.split(",") if v]:
+        out = _train_variant(name, VARIANTS[name], store, args, work)
+        t = time.perf_counter()
+        ev = evaluate(
+            out["checkpoint"],
+            task.name,
+            episodes=args.episodes,
+            runs=args.runs,
+            workers=args.workers,
+            save_videos=args.videos,
+            video_dir=work / f"videos_{name}",
+            progress=not args.no_progress,
+            json_out=work / f"eval_{name}.json",
+        )
+        print(f"[{name}] {ev.summary()} ({time.perf_counter() - t:.0f} s)")
+        out["eval"] = {
+            "mean": ev.mean,
+            "std": ev.std,
+            "per_run": ev.per_run,
+            "predict_ms": ev.predict_ms,
+            "videos": ev.videos,
+        }
+        results["variants"][name] = out
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=str))
+
+    print()
+    print(
+        f"end-to-end: {task.name}, {args.demos} demos, ~{args.minutes:g} min of CPU training "
+        f"per variant, {args.runs} x {args.episodes} unseen episodes"
+    )
+    ref = "-" if expert_rate is None else f"{100 * expert_rate:.1f} %"
+    print(f"expert (scripted, during collection): {ref}")
+    print(
+        f"{'variant':<12} | {'steps':>6} | {'train min':>9} | {'train loss':>10} | "
+        f"{'val loss':>8} | {'success %':>13}"
+    )
+    print("-" * 75)
+    for name, out in results["variants"].items():
+        tr, ev = out["train"], out["eval"]
+
+        def f(x: Any) -> str:
+            return "-" if x is None else f"{x:.4f}"
+
+        print(
+            f"{name:<12} | {tr['global_step']:>6} | {out['train_wall_s'] / 60:>9.1f} | "
+            f"{f(tr['train_loss']):>10} | {f(tr['val_loss']):>8} | "
+            f"{100 * ev['mean']:>5.1f} ± {100 * ev['std']:>4.1f}"
+        )
+    v = results["variants"]
+    if "geohat" in v and "no_geometry" in v:
+        a, b = v["geohat"]["eval"]["mean"], v["no_geometry"]["eval"]["mean"]
+        print(f"\nGeoHAT - no-geometry ablation: {100 * (a - b):+.1f} points")
+    print(f"results: {work / 'results.json'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,399 @@
+"""Training checkpoints -> a runnable policy: rebuild the GeoHATPolicy with its EMA weights and
+wrap it with the stored normalizers, embodiment and observation conversion.
+
+A checkpoint is Lightning's own file (`last.ckpt`, resumable) with one extra entry,
+`checkpoint["geohat"]` (see `module.GeoHATLitModule.checkpoint_payload`):
+
+    format, version, global_step
+    model_config       PolicyConfig.to_dict()
+    training_config    the training section it was trained with
+    state_dim, arm_dim, base_dim, camera_names, horizon, n_action_steps, crop_size, rgb_dtype
+    pointmap           {"scale", "max_depth_m", "quant_scale"} of the training data (quant_scale:
+                       the stores' int16 fixed-scale PointMap codec, applied to live PointMaps)
+    normalizers        GeoHATDataset.normalizers_dict(): state / action min-max, arm_dims,
+                       base_dims, embodiment (the full embodiment spec)
+    datasets           per store: path, task, episodes, steps, seeds of its episodes
+    ema                {"names": trainable parameter names, "state": EMAModel.state_dict()}
+
+Everything but the tensors is plain data, so the file loads with `torch.load(weights_only=True)`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from geohat_data.dataset import Normalizer
+from geohat_data.embodiment import Embodiment
+from geohat_data.training.observation import (
+    DEFAULT_CAMERAS,
+    ObservationConverter,
+    state_layout,
+)
+
+CHECKPOINT_KEY = "geohat"
+_POLICY_PREFIX = "policy."
+
+
+class CheckpointError(ValueError):
+    """A file is missing, is not a GeoHAT training checkpoint, or does not match the policy."""
+
+
+@dataclass
+class LoadedCheckpoint:
+    """The parts of a checkpoint a policy is rebuilt from."""
+
+    path: Path
+    meta: dict[str, Any]
+    state_dict: dict[str, torch.Tensor]
+    global_step: int
+
+
+def read_checkpoint(path: str | Path) -> LoadedCheckpoint:
+    """Load a checkpoint's payload and raw policy weights (on CPU)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        # Memory-mapped: reading the payload of a multi-GB checkpoint (optimizer state and all)
+        # touches only the pages it needs.
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as exc:  # torch raises many types for a corrupt or foreign file
+        raise CheckpointError(f"{path}: cannot read as a torch checkpoint: {exc}") from exc
+    if not isinstance(ckpt, dict) or CHECKPOINT_KEY not in ckpt or "state_dict" not in ckpt:
+        raise CheckpointError(
+            f"{path}: not a GeoHAT training checkpoint (no '{CHECKPOINT_KEY}' entry); "
+            "checkpoints come from `geohat-data train` (<out>/checkpoints/last.ckpt)"
+        )
+    meta = ckpt[CHECKPOINT_KEY]
+    state = {
+        k[len(_POLICY_PREFIX) :]: v
+        for k, v in ckpt["state_dict"].items()
+        if k.startswith(_POLICY_PREFIX)
+    }
+    return LoadedCheckpoint(
+        path, meta, state, int(meta.get("global_step", ckpt.get("global_step", 0)))
+    )
+
+
+def build_policy(meta: Mapping[str, Any], load_pretrained: bool = False) -> Any:
+    """A GeoHATPolicy of the shape a checkpoint payload describes; `load_pretrained` also loads
+    the config's backbone weights file (a fresh training run), else the weights are random
+    until a state dict is loaded."""
+    from geohat_data.policy import GeoHATPolicy, PolicyConfig
+
+    args = (
+        PolicyConfig.from_dict(meta["model_config"]),
+        int(meta["state_dim"]),
+        int(meta["arm_dim"]),
+        int(meta["base_dim"]),
+    )
+    kwargs = {"camera_names": tuple(meta["camera_names"]), "horizon": int(meta["horizon"])}
+    if load_pretrained:
+        return GeoHATPolicy(*args, **kwargs, load_pretrained=True)
+    # Restoring: the state dict holds the backbone, so the policy's "no weights given" warning
+    # would be misleading.
+    policy_logger = logging.getLogger("geohat_data.policy.geohat")
+    level = policy_logger.level
+    policy_logger.setLevel(logging.ERROR)
+    try:
+        return GeoHATPolicy(*args, **kwargs, load_pretrained=False)
+    finally:
+        policy_logger.setLevel(level)
+
+
+def policy_from_checkpoint(loaded: LoadedCheckpoint, use_ema: bool = True) -> Any:
+    """The GeoHATPolicy of a checkpoint (CPU, eval mode), with the EMA weights by default."""
+    policy = build_policy(loaded.meta)
+    missing, unexpected = policy.load_state_dict(loaded.state_dict, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{loaded.path}: weights do not match the model config: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}"
+        )
+    ema = loaded.meta.get("ema")
+    if use_ema and ema is not None:
+        params = dict(policy.named_parameters())
+        shadow = ema["state"]["shadow_params"]
+        if len(shadow) != len(ema["names"]):
+            raise CheckpointError(f"{loaded.path}: EMA names and tensors differ in number")
+        with torch.no_grad():
+            for name, tensor in zip(ema["names"], shadow, strict=True):
+                if name not in params or params[name].shape != tensor.shape:
+                    raise CheckpointError(f"{loaded.path}: EMA parameter {name!r} does not fit")
+                params[name].copy_(tensor)
+    policy.eval()
+    return policy
+
+
+def _default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+class RunnablePolicy:
+    """A trained policy that takes observations and returns executable raw actions.
+
+    `predict_chunk(obs)` returns the full unnormalized action chunk (B, H, A) in the
+    embodiment's action layout (13 dims for Fetch / MS-HAB, 9 for the real robot); `act(obs)`
+    runs the receding horizon (predict H, execute the first `n_action_steps`, per env).
+    Observations are either raw env observations (a dict with `sensor_data`, converted by
+    `ObservationConverter`) or dataset-format batches (GeoHATDataset's layout, state already
+    normalized).
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        meta: Mapping[str, Any],
+        *,
+        device: str | torch.device | None = None,
+        checkpoint_path: str | Path | None = None,
+        global_step: int = 0,
+    ) -> None:
+        self.meta = dict(meta)
+        self.device = torch.device(device) if device is not None else _default_device()
+        self.policy = policy.to(self.device).eval()
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
+        self.global_step = int(global_step)
+        norms = self.meta["normalizers"]
+        self.embodiment = Embodiment(norms["embodiment"])
+        self.state_normalizer = Normalizer.from_dict(norms["state"])
+        self.action_normalizer = Normalizer.from_dict(norms["action"])
+        self.arm_dims = list(norms["arm_dims"])
+        self.base_dims = list(norms["base_dims"])
+        self.arm_normalizer = self.action_normalizer.select(self.arm_dims)
+        self.base_normalizer = self.action_normalizer.select(self.base_dims)
+        self.camera_names = list(self.meta["camera_names"])
+        self.horizon = int(self.meta["horizon"])
+        self.n_action_steps = int(self.meta["n_action_steps"])
+        self.crop_size = int(self.meta["crop_size"])
+        self.rgb_dtype = str(self.meta.get("rgb_dtype", "uint8"))
+        bounds = self.embodiment.spec["action"].get("bounds")
+        self.action_bounds = tuple(float(b) for b in bounds) if bounds else None
+        self._converter: ObservationConverter | None = None
+        self._queues: list[list[np.ndarray]] = []
+
+    # ------------------------------------------------------------------------ description
+    @property
+    def action_dim(self) -> int:
+        return self.embodiment.action_dim
+
+    @property
+    def state_names(self) -> list[str]:
+        return self.embodiment.state_names
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-serializable summary for reports."""
+        return {
+            "checkpoint": str(self.checkpoint_path) if self.checkpoint_path else None,
+            "global_step": self.global_step,
+            "embodiment": self.embodiment.name,
+            "state_dim": self.embodiment.state_dim,
+            "action_dim": self.action_dim,
+            "cameras": self.camera_names,
+            "horizon": self.horizon,
+            "n_action_steps": self.n_action_steps,
+            "geometry": self.meta["model_config"]["geometry"]["input"],
+            "fusion": self.meta["model_config"]["fusion"],
+            "datasets": [
+                {k: d.get(k) for k in ("path", "task", "episodes", "steps")}
+                for d in self.meta.get("datasets", [])
+            ],
+        }
+
+    def training_seeds(self) -> dict[str, set[int]]:
+        """Seeds of the training stores' episodes, per task."""
+        out: dict[str, set[int]] = {}
+        for d in self.meta.get("datasets", []):
+            out.setdefault(str(d.get("task")), set()).update(int(s) for s in d.get("seeds", []))
+        return out
+
+    # ------------------------------------------------------------------------ observations
+    def make_converter(
+        self,
+        cameras: Mapping[str, str] | None = None,
+        *,
+        state_terms: Sequence[str] | None = None,
+        privileged_extras: Sequence[str] | None = None,
+        depth_noise_mm: float = 0.0,
+        depth_dropout: float = 0.0,
+    ) -> ObservationConverter:
+        """An ObservationConverter for this policy: env sensor uid -> camera name (default
+        Fetch's, restricted to the policy's cameras in its order), state terms from the stored
+        state names unless given."""
+        mapping = dict(cameras) if cameras is not None else dict(DEFAULT_CAMERAS)
+        by_name = {name: uid for uid, name in mapping.items()}
+        missing = [c for c in self.camera_names if c not in by_name]
+        if missing:
+            raise ValueError(
+                f"the policy needs cameras {self.camera_names}; the env mapping {mapping} has no "
+                f"{missing}"
+            )
+        ordered = {by_name[c]: c for c in self.camera_names}
+        if state_terms is None or privileged_extras is None:
+            terms, extras = state_layout(self.state_names)
+            state_terms = terms if state_terms is None else state_terms
+            privileged_extras = extras if privileged_extras is None else privileged_extras
+        pm = self.meta.get("pointmap", {})
+        kwargs = {}
+        if "scale" in pm:
+            kwargs["pointmap_scale"] = float(pm["scale"])
+        if "max_depth_m" in pm:
+            kwargs["max_depth_m"] = float(pm["max_depth_m"])
+        if pm.get("quant_scale"):
+            kwargs["pointmap_quant_scale"] = float(pm["quant_scale"])
+        return ObservationConverter(
+            cameras=ordered,
+            state_normalizer=self.state_normalizer,
+            state_terms=list(state_terms),
+            privileged_extras=list(privileged_extras),
+            crop_size=self.crop_size,
+            rgb_dtype=self.rgb_dtype,
+            depth_noise_mm=float(depth_noise_mm),
+            depth_dropout=float(depth_dropout),
+            **kwargs,
+        )
+
+    @property
+    def converter(self) -> ObservationConverter:
+        """The default converter (Fetch cameras, no depth corruption); `set_converter` replaces it."""
+        if self._converter is None:
+            self._converter = self.make_converter()
+        return self._converter
+
+    def set_converter(self, converter: ObservationConverter) -> None:
+        self._converter = converter
+
+    def policy_input(
+        self,
+        obs: Mapping[str, Any],
+        rows: Sequence[int] | None = None,
+        rngs: Sequence[np.random.Generator] | None = None,
+    ) -> dict[str, Any]:
+        """Dataset-format input on the policy's device from a raw env observation or a
+        dataset-format batch (a single unbatched sample gets a batch axis)."""
+        if "sensor_data" in obs:
+            batch = self.converter(obs, rngs=rngs, rows=rows)
+        elif "rgb" in obs and "state" in obs:
+            batch = {k: obs[k] for k in ("rgb", "pointmap", "pointmap_valid", "state")}
+            if batch["state"].ndim == 1:
+                batch = _tree(batch, lambda t: t[None])
+            if rows is not None:
+                idx = torch.as_tensor(list(rows), dtype=torch.long)
+                batch = _tree(batch, lambda t: t[idx])
+        else:
+            raise ValueError(
+                "observation is neither a raw env observation (sensor_data, agent, extra) nor a "
+                "dataset-format sample (rgb, pointmap, pointmap_valid, state)"
+            )
+        return _tree(batch, lambda t: torch.as_tensor(t).to(self.device, non_blocking=True))
+
+    # ------------------------------------------------------------------------ actions
+    def unnormalize(
+        self, arm: np.ndarray | torch.Tensor, base: np.ndarray | torch.Tensor
+    ) -> np.ndarray:
+        """Policy outputs in [-1, 1] (..., arm) and (..., base) -> raw actions (..., A)."""
+        arm_np = arm.detach().float().cpu().numpy() if isinstance(arm, torch.Tensor) else arm
+        base_np = base.detach().float().cpu().numpy() if isinstance(base, torch.Tensor) else base
+        arm_raw = self.arm_normalizer.unnormalize(np.asarray(arm_np, np.float32))
+        base_raw = self.base_normalizer.unnormalize(np.asarray(base_np, np.float32))
+        out = np.empty((*arm_raw.shape[:-1], self.action_dim), dtype=np.float32)
+        out[..., self.arm_dims] = arm_raw
+        out[..., self.base_dims] = base_raw
+        return out
+
+    @torch.no_grad()
+    def predict_normalized(
+        self,
+        obs: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        rows: Sequence[int] | None = None,
+        rngs: Sequence[np.random.Generator] | None = None,
+    ) -> dict[str, Any]:
+        """{"action_arm", "action_base"} in [-1, 1], (B, H, .), as the policy predicts them."""
+        batch = self.policy_input(obs, rows=rows, rngs=rngs)
+        if self.device.type == "cuda":
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                return self.policy.predict_action(batch, generator=generator)
+        return self.policy.predict_action(batch, generator=generator)
+
+    def predict_chunk(
+        self,
+        obs: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        rows: Sequence[int] | None = None,
+        rngs: Sequence[np.random.Generator] | None = None,
+    ) -> np.ndarray:
+        """(B, H, A) float32 raw actions, clipped to the embodiment's action bounds."""
+        out = self.predict_normalized(obs, generator=generator, rows=rows, rngs=rngs)
+        actions = self.unnormalize(out["action_arm"], out["action_base"])
+        if self.action_bounds is not None:
+            np.clip(actions, self.action_bounds[0], self.action_bounds[1], out=actions)
+        return actions
+
+    def reset(self, num_envs: int | None = None, env_ids: Sequence[int] | None = None) -> None:
+        """Forget queued actions: all envs (optionally resizing to `num_envs`) or `env_ids`."""
+        if num_envs is not None:
+            self._queues = [[] for _ in range(int(num_envs))]
+        elif env_ids is None:
+            self._queues = [[] for _ in self._queues]
+        else:
+            for i in env_ids:
+                self._queues[int(i)] = []
+
+    def needs_prediction(self) -> list[int]:
+        """Envs whose queue of executable actions is empty."""
+        return [i for i, q in enumerate(self._queues) if not q]
+
+    def act(
+        self,
+        obs: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        rngs: Sequence[np.random.Generator] | None = None,
+        active: Sequence[int] | None = None,
+    ) -> np.ndarray:
+        """(num_envs, A) raw actions for this step: the envs whose queues ran out predict a new
+        chunk (only those rows are converted and predicted) and queue its first
+        `n_action_steps` actions. rngs: one per env (depth corruptions)."""
+        n = int((obs["state"] if "state" in obs else obs["agent"]["qpos"]).shape[0])
+        if len(self._queues) != n:
+            self.reset(num_envs=n)
+        wanted = set(range(n)) if active is None else {int(i) for i in active}
+        empty = [i for i in self.needs_prediction() if i in wanted]
+        if empty:
+            sub_rngs = [rngs[i] for i in empty] if rngs is not None else None
+            chunk = self.predict_chunk(obs, generator=generator, rows=empty, rngs=sub_rngs)
+            for row, i in enumerate(empty):
+                self._queues[i] = list(chunk[row, : self.n_action_steps])
+        out = np.zeros((n, self.action_dim), dtype=np.float32)
+        for i in sorted(wanted):
+            out[i] = self._queues[i].pop(0)
+        return out
+
+
+def _tree(x: Any, fn: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {k: _tree(v, fn) for k, v in x.items()}
+    return fn(x)
+
+
+def load_policy(
+    path: str | Path, device: str | torch.device | None = None, use_ema: bool = True
+) -> RunnablePolicy:
+    """Rebuild a runnable policy from a training checkpoint alone (EMA weights by default;
+    device: CUDA when available, else CPU)."""
+    loaded = read_checkpoint(path)
+    policy = policy_from_checkpoint(loaded, use_ema=use_ema)
+    return RunnablePolicy(
+        policy,
+        loaded.meta,
+        device=device,
+        checkpoint_path=loaded.path,
+        global_step=loaded.global_step,
+    )

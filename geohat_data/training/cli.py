@@ -1,0 +1,353 @@
+"""The `train` and `evaluate` subcommands of `geohat-data` (registered by geohat_data/cli.py with
+`main.add_command(train_cmd)` / `main.add_command(evaluate_cmd)`): parse, call one library
+function, print. Heavy imports stay inside the functions."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import sys
+from pathlib import Path
+
+import click
+
+
+def _fail(message: str, code: int = 2) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(code)
+
+
+def _parse_sets(items: tuple[str, ...]) -> dict[str, object]:
+    """--set KEY=VALUE pairs; values are YAML (numbers, null, true, lists)."""
+    import yaml
+
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            _fail(f"--set expects KEY=VALUE (e.g. model.geometry.input=none), got {item!r}")
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            _fail(f"--set {item!r}: cannot parse the value: {exc}")
+        if isinstance(parsed, str):
+            # YAML 1.1 reads 1e-3 (no dot) as a string; a number is what was meant.
+            with contextlib.suppress(ValueError):
+                parsed = float(parsed)
+        out[key.strip()] = parsed
+    return out
+
+
+def _devices(value: str) -> int | str:
+    return int(value) if value.isdigit() else value
+
+
+@click.command("train")
+@click.option(
+    "--dataset",
+    "datasets",
+    multiple=True,
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="Dataset store (repeatable: several stores of one embodiment are pooled).",
+)
+@click.option(
+    "--config",
+    default="geohat_paper",
+    show_default=True,
+    help="Training config: a name under pipelines/train/ (geohat_paper, "
+    "geohat_cpu_tiny) or a YAML path.",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Run folder (checkpoints/last.ckpt, logs); rerun to resume.",
+)
+@click.option(
+    "--max-steps",
+    type=int,
+    default=None,
+    help="Optimizer steps in total (default: the config's training/max_steps).",
+)
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a config key, e.g. --set model.geometry.input=none "
+    "--set training.optimizer.lr=3e-4 (repeatable).",
+)
+@click.option(
+    "--devices",
+    default="auto",
+    show_default=True,
+    help="Lightning devices: auto, a count (several GPUs train with DDP) or ids '0,1'.",
+)
+@click.option(
+    "--accelerator",
+    default="auto",
+    show_default=True,
+    type=click.Choice(["auto", "cpu", "gpu", "cuda"]),
+)
+@click.option(
+    "--strategy",
+    default="auto",
+    show_default=True,
+    help="Lightning strategy (auto: DDP on several devices).",
+)
+@click.option(
+    "--precision",
+    default=None,
+    type=click.Choice(["auto", "32", "bf16-mixed", "16-mixed"]),
+    help="Default: the config's (auto = bf16-mixed on GPU, 32 on CPU).",
+)
+@click.option("--batch-size", type=int, default=None, help="Override training/batch_size.")
+@click.option("--num-workers", type=int, default=None, help="Override training/num_workers.")
+@click.option(
+    "--backbone-weights",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="DINOv2 ViT-B/14 weights (.pth or .safetensors) for a fresh run.",
+)
+@click.option(
+    "--cache",
+    type=click.Choice(["auto", "ram", "mmap"]),
+    default="auto",
+    show_default=True,
+    help="Where the training data lives: RAM, or a memory-mapped disk cache "
+    "(auto: RAM while it takes under a quarter of it).",
+)
+@click.option("--no-resume", is_flag=True, help="Refuse to continue a run already in --out.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def train_cmd(
+    datasets: tuple[Path, ...],
+    config: str,
+    out_dir: Path,
+    max_steps: int | None,
+    sets: tuple[str, ...],
+    devices: str,
+    accelerator: str,
+    strategy: str,
+    precision: str | None,
+    batch_size: int | None,
+    num_workers: int | None,
+    backbone_weights: Path | None,
+    cache: str,
+    no_resume: bool,
+    no_progress: bool,
+) -> None:
+    """Train GeoHAT on one or more datasets: AdamW with warmup + cosine, EMA weights for
+    validation and in every checkpoint (with the normalizers, embodiment and model config, so
+    <out>/checkpoints/last.ckpt alone runs the policy). Rerun the same command to resume."""
+    from geohat_data.config import ConfigError
+    from geohat_data.store.reader import StoreError
+    from geohat_data.training.checkpoint import CheckpointError
+    from geohat_data.training.train import train
+
+    try:
+        result = train(
+            list(datasets),
+            config,
+            out_dir,
+            max_steps=max_steps,
+            devices=_devices(devices),
+            accelerator=accelerator,
+            strategy=strategy,
+            precision=precision,
+            overrides=_parse_sets(sets) or None,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            backbone_weights=backbone_weights,
+            cache=cache,
+            resume=not no_resume,
+            progress=not no_progress,
+        )
+    except KeyboardInterrupt:
+        click.echo(f"\ninterrupted: rerun the same command to resume from {out_dir}", err=True)
+        sys.exit(130)
+    except (
+        ConfigError,
+        CheckpointError,
+        StoreError,
+        FileExistsError,
+        FileNotFoundError,
+        ValueError,
+    ) as exc:
+        _fail(str(exc))
+    click.echo(result.summary())
+
+
+@click.command("evaluate")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="A training checkpoint (<run>/checkpoints/last.ckpt).",
+)
+@click.option("--task", "task_name", required=True, help="A task from `geohat-data tasks`.")
+@click.option(
+    "--episodes", type=int, default=100, show_default=True, help="Unseen episodes per run."
+)
+@click.option(
+    "--runs",
+    type=int,
+    default=3,
+    show_default=True,
+    help="Runs (each on its own seeds); the success rate is mean +- std over them.",
+)
+@click.option(
+    "--seed-offset",
+    type=int,
+    default=None,
+    help="First evaluation seed (default 10,000,000: far from collection seeds).",
+)
+@click.option(
+    "--max-steps",
+    type=int,
+    default=None,
+    help="Step limit per episode (default: the task's max_steps).",
+)
+@click.option(
+    "--depth-noise-mm",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Test-time Gaussian noise on the raw depth, std in mm (paper: 100, 200, 500).",
+)
+@click.option(
+    "--depth-dropout",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Test-time fraction of depth pixels dropped in random regions (paper: 0.1, 0.2, 0.5).",
+)
+@click.option(
+    "--save-videos",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Write MP4s of the first N episodes of the first run.",
+)
+@click.option(
+    "--video-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Folder for the videos (default: beside the checkpoint, eval_videos/).",
+)
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    help="CPU worker processes, one env each (default: one per core); 0 runs in this "
+    "process over --num-envs envs (GPU sim).",
+)
+@click.option("--num-envs", type=int, default=None, help="Envs batched in-process (--workers 0).")
+@click.option(
+    "--device", default=None, help="Policy device in this process (default: cuda if available)."
+)
+@click.option(
+    "--sim-backend",
+    type=click.Choice(["cpu", "gpu"]),
+    default=None,
+    help="Override the task's simulation backend.",
+)
+@click.option(
+    "--asset-dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="ManiSkill asset folder (MS-HAB tasks).",
+)
+@click.option(
+    "--checkpoints",
+    "checkpoint_root",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="MS-HAB checkpoint root (MS-HAB tasks).",
+)
+@click.option(
+    "--json-out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write the full report (every episode) as JSON.",
+)
+@click.option(
+    "--allow-seen-seeds", is_flag=True, help="Evaluate even on seeds of training episodes."
+)
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def evaluate_cmd(
+    checkpoint: Path,
+    task_name: str,
+    episodes: int,
+    runs: int,
+    seed_offset: int | None,
+    max_steps: int | None,
+    depth_noise_mm: float,
+    depth_dropout: float,
+    save_videos: int,
+    video_dir: Path | None,
+    workers: int | None,
+    num_envs: int | None,
+    device: str | None,
+    sim_backend: str | None,
+    asset_dir: Path | None,
+    checkpoint_root: Path | None,
+    json_out: Path | None,
+    allow_seen_seeds: bool,
+    no_progress: bool,
+) -> None:
+    """Roll a trained policy out in TASK's env on unseen seeds (predict 16 actions, execute 8)
+    and print the success rate, mean +- std over runs, as the paper reports it."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    from geohat_data.config import ConfigError
+    from geohat_data.training.checkpoint import CheckpointError
+    from geohat_data.training.evaluate import EVAL_SEED_OFFSET, evaluate
+
+    try:
+        from geohat_data.sources.sim.mshab_env import MSHABRequirementsError
+    except ImportError:  # gymnasium missing: MS-HAB tasks fail later with their own message
+        MSHABRequirementsError = RuntimeError  # noqa: N806
+
+    try:
+        report = evaluate(
+            checkpoint,
+            task_name,
+            episodes=episodes,
+            runs=runs,
+            seed_offset=EVAL_SEED_OFFSET if seed_offset is None else seed_offset,
+            depth_noise_mm=depth_noise_mm,
+            depth_dropout=depth_dropout,
+            save_videos=save_videos,
+            video_dir=video_dir,
+            max_steps=max_steps,
+            workers=workers,
+            num_envs=num_envs,
+            device=device,
+            sim_backend=sim_backend,
+            asset_dir=asset_dir,
+            checkpoint_root=checkpoint_root,
+            allow_seen_seeds=allow_seen_seeds,
+            progress=not no_progress,
+            json_out=json_out,
+        )
+    except KeyboardInterrupt:
+        click.echo("\ninterrupted", err=True)
+        sys.exit(130)
+    except MSHABRequirementsError as exc:
+        _fail(str(exc))
+    except (ConfigError, CheckpointError, ValueError) as exc:
+        _fail(str(exc))
+    click.echo(report.summary())
+    if report.videos:
+        click.echo("videos:\n  " + "\n  ".join(report.videos))
+    if json_out is not None:
+        click.echo(f"report: {json_out}")
+    else:
+        click.echo(
+            json.dumps(
+                {"success_mean": report.mean, "success_std": report.std, "per_run": report.per_run}
+            )
+        )

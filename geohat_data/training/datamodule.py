@@ -1,0 +1,295 @@
+"""The LightningDataModule of GeoHAT training: train / val GeoHATDatasets split by episode, served
+as whole batches by `GeoHATDataset.get_batch` in the loader workers.
+
+The shuffle order and the augmentation are a function of (seed, epoch) only, so every rank of a
+multi-GPU run computes the same batch order and takes its own share of the batches (Lightning's
+DistributedSampler is switched off for this loader: it would split samples, not batches).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler
+
+from geohat_data.dataset import GeoHATDataset, IndexBatchSampler, _BatchView
+from geohat_data.store.reader import open_store
+
+# "auto" keeps the split in process memory while it takes at most this share of the machine's
+# RAM; larger datasets (or several ranks on one host) memory-map a disk cache shared by all
+# processes instead.
+_RAM_CACHE_MAX_FRACTION = 0.25
+
+
+class RankBatchSampler(Sampler):
+    """IndexBatchSampler's batches, batch b going to rank b % world_size; every rank gets the
+    same number of batches (the remainder is dropped), so collective ops stay in step."""
+
+    def __init__(
+        self,
+        num_samples: int,
+        batch_size: int,
+        *,
+        rank: int = 0,
+        world_size: int = 1,
+        **kwargs: Any,
+    ) -> None:
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
+        self.batches = IndexBatchSampler(num_samples, batch_size, **kwargs)
+        self.rank = int(rank)
+        self.world_size = int(world_size)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.batches.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.batches) // self.world_size
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        last = len(self) * self.world_size
+        for b, item in enumerate(self.batches):
+            if b >= last:
+                break
+            if b % self.world_size == self.rank:
+                yield item
+
+
+def dataset_bytes(paths: Sequence[str | Path], cameras: Sequence[str] | None = None) -> int:
+    """Bytes the committed rows of these stores take in memory (every array GeoHATDataset loads)."""
+    total = 0
+    for p in paths:
+        store = open_store(p)
+        cams = list(cameras) if cameras is not None else store.cameras
+        keys = [f"{c}/{a}" for c in cams for a in ("rgb", "pointmap", "pointmap_valid")]
+        for key in [*keys, "state", "action"]:
+            arr = store.arrays[key]
+            total += store.num_steps * int(np.prod(arr.shape[1:])) * arr.dtype.itemsize
+    return total
+
+
+def choose_cache(
+    paths: Sequence[str | Path], cameras: Sequence[str] | None = None, world_size: int = 1
+) -> Literal["ram", "mmap"]:
+    """'ram' while one copy per local process fits in a quarter of the RAM, else 'mmap'."""
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return "mmap"
+    need = dataset_bytes(paths, cameras) * max(1, world_size)
+    return "ram" if need <= _RAM_CACHE_MAX_FRACTION * ram else "mmap"
+
+
+class GeoHATDataModule(pl.LightningDataModule):
+    """Train and validation GeoHATDatasets over `dataset_paths` (pooled; split by episode).
+
+    The train split uses random 126 px crops (`random_crop`), the validation split the centre
+    crop. Both share the normalization of the pooled store statistics. `setup` is idempotent, so
+    the datasets can be built before `Trainer.fit` (the LightningModule needs their dimensions
+    and normalizers) and are not loaded twice.
+    """
+
+    def __init__(
+        self,
+        dataset_paths: str | Path | Sequence[str | Path],
+        *,
+        horizon: int = 16,
+        batch_size: int = 64,
+        val_batch_size: int | None = None,
+        crop_size: int = 126,
+        random_crop: bool = True,
+        cameras: Sequence[str] | None = None,
+        val_fraction: float = 0.1,
+        split_seed: int = 0,
+        seed: int = 0,
+        num_workers: int = 2,
+        cache: Literal["auto", "ram", "mmap"] = "auto",
+        cache_dir: str | Path | None = None,
+        rgb_dtype: Literal["uint8", "float32"] = "uint8",
+        depth_noise_sigma_mm: float = 0.0,
+        depth_dropout_fraction: float = 0.0,
+        progress: bool | None = None,
+    ) -> None:
+        super().__init__()
+        paths = [dataset_paths] if isinstance(dataset_paths, (str, Path)) else list(dataset_paths)
+        if not paths:
+            raise ValueError("GeoHATDataModule: no dataset paths given")
+        self.dataset_paths = [Path(p) for p in paths]
+        self.horizon = int(horizon)
+        self.batch_size = int(batch_size)
+        self.val_batch_size = int(val_batch_size or batch_size)
+        self.crop_size = int(crop_size)
+        self.random_crop = bool(random_crop)
+        self.cameras = list(cameras) if cameras is not None else None
+        self.val_fraction = float(val_fraction)
+        self.split_seed = int(split_seed)
+        self.seed = int(seed)
+        self.num_workers = int(num_workers)
+        self.cache = cache
+        self.cache_dir = cache_dir
+        self.rgb_dtype = rgb_dtype
+        self.depth_noise_sigma_mm = float(depth_noise_sigma_mm)
+        self.depth_dropout_fraction = float(depth_dropout_fraction)
+        self.progress = progress
+        self.train_set: GeoHATDataset | None = None
+        self.val_set: GeoHATDataset | None = None
+
+    @classmethod
+    def from_config(
+        cls,
+        dataset_paths: str | Path | Sequence[str | Path],
+        training: Mapping[str, Any],
+        **overrides: Any,
+    ) -> GeoHATDataModule:
+        """From a loaded config's `training` section (`policy.load_train_config`)."""
+        kwargs: dict[str, Any] = {
+            "horizon": training["horizon"],
+            "batch_size": training["batch_size"],
+            "crop_size": training["crop_size"],
+            "random_crop": training["random_crop"],
+            "cameras": training["cameras"],
+            "val_fraction": training["val_fraction"],
+            "seed": training["seed"],
+            "num_workers": training["num_workers"],
+            "depth_noise_sigma_mm": training["depth_noise_sigma_mm"],
+            "depth_dropout_fraction": training["depth_dropout_fraction"],
+        }
+        kwargs.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(dataset_paths, **kwargs)
+
+    # ------------------------------------------------------------------------ datasets
+    def _world_size(self) -> int:
+        trainer = getattr(self, "trainer", None)
+        return int(trainer.world_size) if trainer is not None else 1
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        cache = self.cache
+        if cache == "auto":
+            cache = choose_cache(self.dataset_paths, self.cameras, world_size=self._world_size())
+        common: dict[str, Any] = {
+            "horizon": self.horizon,
+            "val_fraction": self.val_fraction,
+            "split_seed": self.split_seed,
+            "crop_size": self.crop_size,
+            "rgb_dtype": self.rgb_dtype,
+            "seed": self.seed,
+            "cameras": self.cameras,
+            "cache": cache,
+            "cache_dir": self.cache_dir,
+            "progress": self.progress,
+        }
+        self.train_set = GeoHATDataset(
+            self.dataset_paths,
+            split="train",
+            random_crop=self.random_crop,
+            depth_noise_sigma_mm=self.depth_noise_sigma_mm,
+            depth_dropout_fraction=self.depth_dropout_fraction,
+            **common,
+        )
+        if len(self.train_set) == 0:
+            raise ValueError(
+                f"{', '.join(map(str, self.dataset_paths))}: no training samples "
+                f"({self.train_set.num_episodes} training episodes)"
+            )
+        if self.val_fraction > 0:
+            val = GeoHATDataset(self.dataset_paths, split="val", random_crop=False, **common)
+            self.val_set = val if len(val) else None
+        self.resolved_cache = cache
+
+    @property
+    def has_val(self) -> bool:
+        return self.val_set is not None
+
+    def _require(self) -> GeoHATDataset:
+        if self.train_set is None:
+            self.setup("fit")
+        assert self.train_set is not None
+        return self.train_set
+
+    @property
+    def state_dim(self) -> int:
+        return self._require().embodiment.state_dim
+
+    @property
+    def arm_dim(self) -> int:
+        return len(self._require().arm_dims)
+
+    @property
+    def base_dim(self) -> int:
+        return len(self._require().base_dims)
+
+    @property
+    def camera_names(self) -> list[str]:
+        return list(self._require().cameras)
+
+    def normalizers_dict(self) -> dict[str, Any]:
+        return self._require().normalizers_dict()
+
+    def dataset_summary(self) -> list[dict[str, Any]]:
+        """Per store: path, task, episode and step counts and the seeds its episodes were
+        collected with (so an evaluation can prove its seeds unseen)."""
+        out = []
+        for p in self.dataset_paths:
+            store = open_store(p)
+            seeds = sorted({int(m["seed"]) for m in store.all_episode_meta() if "seed" in m})
+            out.append(
+                {
+                    "path": str(Path(p).resolve()),
+                    "task": store.attrs.get("task"),
+                    "episodes": int(store.num_episodes),
+                    "steps": int(store.num_steps),
+                    "seeds": seeds,
+                }
+            )
+        return out
+
+    # ------------------------------------------------------------------------ loaders
+    def _loader(self, dataset: GeoHATDataset, batch_size: int, shuffle: bool) -> DataLoader:
+        trainer = getattr(self, "trainer", None)
+        rank = int(trainer.global_rank) if trainer is not None else 0
+        world = self._world_size()
+        # drop_last keeps every training batch full; a dataset smaller than one batch per rank
+        # still yields one (partial) batch instead of none.
+        drop_last = shuffle and len(dataset) >= batch_size * world
+        sampler = RankBatchSampler(
+            len(dataset),
+            batch_size,
+            rank=rank,
+            world_size=world,
+            shuffle=shuffle,
+            drop_last=drop_last,
+            seed=dataset.seed,
+        )
+        if len(sampler) == 0:
+            # fewer batches than ranks: every rank reads the first one rather than none
+            sampler = RankBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=dataset.seed)
+        kwargs: dict[str, Any] = {}
+        if self.num_workers > 0:
+            kwargs["persistent_workers"] = True
+        accelerator = getattr(getattr(trainer, "accelerator", None), "__class__", type(None))
+        pin = torch.cuda.is_available() and "CUDA" in accelerator.__name__
+        return DataLoader(
+            _BatchView(dataset),
+            batch_size=None,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            pin_memory=pin,
+            **kwargs,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self._require(), self.batch_size, shuffle=True)
+
+    def val_dataloader(self) -> DataLoader | list:
+        self._require()
+        if self.val_set is None:
+            return []
+        return self._loader(self.val_set, self.val_batch_size, shuffle=False)

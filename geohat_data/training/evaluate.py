@@ -1,0 +1,542 @@
+"""`evaluate`: roll a trained policy out in its task's env on unseen seeds and report the success
+rate as the paper does (mean +- std over runs), optionally under depth corruptions, with videos.
+
+Protocol (paper section 4 / appendix A.3):
+- Receding horizon: the policy predicts H = 16 actions and the first `n_action_steps` = 8 are
+  executed before it predicts again.
+- An episode succeeds when the task's success flag is set within `max_steps` steps (default:
+  the task's declared `max_steps`, 200 for every declared task as in the paper). It ends at its
+  first success.
+- Seeds: run r, episode k uses seed `seed_offset + r * RUN_SEED_STRIDE + k`, with
+  `seed_offset` = EVAL_SEED_OFFSET (10,000,000) by default. Collection uses `seed_start + k` from
+  0 (plus one seed per failed attempt), so the two never meet in practice; the seeds of every
+  training episode are stored in the checkpoint and an overlap is refused.
+- Depth corruptions (test time): Gaussian noise with std `depth_noise_mm` on the raw depth (mm)
+  and `depth_dropout`, the fraction of all depth pixels zeroed in random rectangles
+  (`geometry.perturb_depth`), both before the PointMap is computed; drawn from a generator seeded
+  by the episode's seed, so a rerun reproduces them.
+- Success rate per run = successes / episodes; the report gives the mean and the standard
+  deviation (numpy's, ddof = 0) of the per-run rates, in percent.
+
+On CPU each env runs in its own spawned worker process (one per core, LP_NUM_THREADS=1, as the
+collector); `workers=0` runs in this process over a batch of `num_envs` envs (the GPU-sim path).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geohat_data.embodiment import Embodiment
+
+EVAL_SEED_OFFSET = 10_000_000
+RUN_SEED_STRIDE = 100_000
+# Seed-stream tags, so depth corruption and diffusion noise draw independent streams per episode.
+_DEPTH_STREAM = 0xDE
+_NOISE_STREAM = 0xD1
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    run: int
+    index: int
+    seed: int
+    video: bool = False
+
+
+@dataclass
+class EpisodeResult:
+    run: int
+    index: int
+    seed: int
+    success: bool
+    steps: int
+    success_step: int | None
+    video: str | None = None
+
+
+@dataclass
+class EvalReport:
+    """Outcome of `evaluate`."""
+
+    task: str
+    checkpoint: str
+    episodes: int
+    runs: int
+    seed_offset: int
+    max_steps: int
+    depth_noise_mm: float
+    depth_dropout: float
+    per_run: list[float]
+    mean: float
+    std: float
+    results: list[EpisodeResult] = field(default_factory=list)
+    env_steps: int = 0
+    wall_s: float = 0.0
+    predict_ms: float | None = None
+    policy: dict[str, Any] = field(default_factory=dict)
+    videos: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        runs = ", ".join(f"{100 * r:.1f}" for r in self.per_run)
+        perturb = []
+        if self.depth_noise_mm:
+            perturb.append(f"depth noise {self.depth_noise_mm:g} mm")
+        if self.depth_dropout:
+            perturb.append(f"depth dropout {100 * self.depth_dropout:g} %")
+        cond = f"; {', '.join(perturb)}" if perturb else ""
+        pred = f", {self.predict_ms:.0f} ms per prediction" if self.predict_ms else ""
+        return (
+            f"{self.task}: success {100 * self.mean:.1f} ± {100 * self.std:.1f} % "
+            f"({self.runs} run(s) x {self.episodes} unseen episodes, max {self.max_steps} steps, "
+            f"seeds from {self.seed_offset}{cond}); per run: {runs}; "
+            f"{self.env_steps} env steps in {self.wall_s:.0f} s{pred}"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def eval_seeds(runs: int, episodes: int, seed_offset: int = EVAL_SEED_OFFSET) -> list[list[int]]:
+    """Seeds of each run's episodes (see the module docstring)."""
+    if episodes > RUN_SEED_STRIDE:
+        raise ValueError(f"at most {RUN_SEED_STRIDE} episodes per run")
+    return [[seed_offset + r * RUN_SEED_STRIDE + k for k in range(episodes)] for r in range(runs)]
+
+
+# ------------------------------------------------------------------------------- rollouts
+@dataclass(frozen=True)
+class _RolloutConfig:
+    """What a rollout loop needs besides the env and the policy (picklable for workers)."""
+
+    checkpoint: str
+    spec: Any  # collector.RolloutSpec
+    max_steps: int
+    depth_noise_mm: float
+    depth_dropout: float
+    video_dir: str | None
+    use_ema: bool = True
+
+
+def _video_frame(
+    obs: dict[str, Any], i: int, cameras: dict[str, str], scale: float, max_depth_m: float
+) -> np.ndarray:
+    """One video frame of env i: per camera, RGB and depth (colour-mapped), side by side."""
+    from geohat_data.geometry import pointmap_from_depth
+    from geohat_data.training.observation import _numpy
+    from geohat_data.view import depth_colors
+
+    tiles = []
+    for uid in cameras:
+        rgb = _numpy(obs["sensor_data"][uid]["rgb"])[i]
+        depth = _numpy(obs["sensor_data"][uid]["depth"])[i]
+        K = _numpy(obs["sensor_param"][uid]["intrinsic_cv"])[i]
+        pm, valid = pointmap_from_depth(depth, K, scale=scale, max_depth_m=max_depth_m)
+        tiles += [rgb, depth_colors(pm[None], valid[None], scale, max_depth_m)[0]]
+    return np.concatenate(tiles, axis=1).repeat(2, axis=0).repeat(2, axis=1)
+
+
+def _write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
+    import imageio.v2 as imageio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimwrite(path, frames, fps=fps, codec="libx264", quality=8, macro_block_size=1)
+
+
+def run_policy_rollouts(
+    env: Any,
+    policy: Any,
+    cfg: _RolloutConfig,
+    next_job: Callable[[], EvalJob | None],
+    emit: Callable[[EpisodeResult], None],
+    on_predict: Callable[[float], None] | None = None,
+) -> int:
+    """Roll `policy` (a RunnablePolicy) out on every env of a (batched) env until `next_job`
+    returns None and all running episodes are done; returns the env steps taken."""
+    import torch
+
+    from geohat_data.sources.sim.collector import _as_numpy_bool
+
+    spec = cfg.spec
+    num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+    converter = policy.make_converter(
+        spec.cameras,
+        state_terms=list(spec.state_terms),
+        privileged_extras=list(spec.privileged_extras),
+        depth_noise_mm=cfg.depth_noise_mm,
+        depth_dropout=cfg.depth_dropout,
+    )
+    policy.set_converter(converter)
+    policy.reset(num_envs=num_envs)
+    control_hz = int(round(getattr(env.unwrapped, "control_freq", 20) or 20))
+    head = list(spec.head_action_dims)
+
+    jobs: list[EvalJob | None] = [next_job() for _ in range(num_envs)]
+    active = [i for i in range(num_envs) if jobs[i] is not None]
+    if not active:
+        return 0
+    rngs: list[np.random.Generator | None] = [None] * num_envs
+    frames: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+    # One diffusion-noise generator per process; with a single env it is re-seeded per
+    # episode, so an episode's rollout does not depend on which worker ran it.
+    generator = torch.Generator(device=policy.device)
+
+    def start(ids: list[int]) -> None:
+        for i in ids:
+            job = jobs[i]
+            assert job is not None
+            rngs[i] = np.random.default_rng([job.seed, _DEPTH_STREAM])
+            frames[i] = []
+        if ids:
+            generator.manual_seed(int(jobs[ids[0]].seed) * 2 + _NOISE_STREAM)  # type: ignore[union-attr]
+        policy.reset(env_ids=ids)
+
+    def seeds_of(ids: list[int]) -> list[int]:
+        return [int(jobs[i].seed) for i in ids]  # type: ignore[union-attr]
+
+    if num_envs == 1:
+        obs, _ = env.reset(seed=seeds_of(active)[0])
+    else:
+        obs, _ = env.reset(seed=[j.seed if j is not None else 0 for j in jobs])
+    start(active)
+    steps = np.zeros(num_envs, dtype=np.int64)
+    total = 0
+    scale, max_depth = converter.pointmap_scale, converter.max_depth_m
+    while active:
+        for i in active:
+            if jobs[i].video:  # type: ignore[union-attr]
+                frames[i].append(_video_frame(obs, i, spec.cameras, scale, max_depth))
+        predicting = bool([i for i in policy.needs_prediction() if i in active])
+        t = time.perf_counter()
+        actions = policy.act(obs, generator=generator, rngs=rngs, active=active)
+        if predicting and on_predict is not None:
+            on_predict(time.perf_counter() - t)
+        if spec.zero_head_actions:
+            actions[:, head] = 0.0
+        obs, _, _, _, info = env.step(torch.from_numpy(actions) if num_envs > 1 else actions[0])
+        success = _as_numpy_bool(info["success"], num_envs)
+        steps[active] += 1
+        total += len(active)
+        done = [i for i in active if success[i] or steps[i] >= cfg.max_steps]
+        for i in done:
+            job = jobs[i]
+            assert job is not None
+            video = None
+            if job.video and cfg.video_dir:
+                frames[i].append(_video_frame(obs, i, spec.cameras, scale, max_depth))
+                tag = "success" if success[i] else "failure"
+                path = Path(cfg.video_dir) / (
+                    f"{spec.task}_run{job.run}_ep{job.index:03d}_seed{job.seed}_{tag}.mp4"
+                )
+                _write_video(frames[i], path, control_hz)
+                video = str(path)
+            emit(
+                EpisodeResult(
+                    job.run,
+                    job.index,
+                    job.seed,
+                    bool(success[i]),
+                    int(steps[i]),
+                    int(steps[i]) if success[i] else None,
+                    video,
+                )
+            )
+        still = [i for i in active if i not in done]
+        fresh = []
+        for i in done:
+            jobs[i] = next_job()
+            steps[i] = 0
+            frames[i] = []
+            if jobs[i] is not None:
+                fresh.append(i)
+        if fresh:
+            if num_envs == 1:
+                obs, _ = env.reset(seed=seeds_of(fresh)[0])
+            else:
+                obs, _ = env.reset(seed=seeds_of(fresh), options={"env_idx": torch.tensor(fresh)})
+            start(fresh)
+        active = still + fresh
+    return total
+
+
+def _worker_main(cfg: _RolloutConfig, jobs: Any, results: Any) -> None:
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        from geohat_data.sources.sim.collector import make_env
+        from geohat_data.training.checkpoint import load_policy
+
+        policy = load_policy(cfg.checkpoint, device="cpu", use_ema=cfg.use_ema)
+        env = make_env(cfg.spec)
+        results.put(("ready", os.getpid(), None))
+        run_policy_rollouts(
+            env,
+            policy,
+            cfg,
+            jobs.get,
+            lambda r: results.put(("result", os.getpid(), r)),
+            lambda dt: results.put(("predict", os.getpid(), dt)),
+        )
+        env.close()
+        results.put(("exit", os.getpid(), None))
+    except BaseException:  # report everything, even KeyboardInterrupt, then die
+        results.put(("error", os.getpid(), traceback.format_exc()))
+
+
+def _run_in_process(
+    cfg: _RolloutConfig,
+    policy: Any,
+    num_envs: int,
+    todo: list[EvalJob],
+    handle: Callable[[EpisodeResult], None],
+    on_predict: Callable[[float], None],
+) -> int:
+    from geohat_data.sources.sim.collector import make_env
+
+    env = make_env(cfg.spec, num_envs)
+    pending = list(todo)
+    try:
+        return run_policy_rollouts(
+            env, policy, cfg, lambda: pending.pop(0) if pending else None, handle, on_predict
+        )
+    finally:
+        env.close()
+
+
+def _run_with_workers(
+    cfg: _RolloutConfig,
+    workers: int,
+    todo: list[EvalJob],
+    handle: Callable[[EpisodeResult], None],
+    on_predict: Callable[[float], None],
+) -> None:
+    ctx = mp.get_context("spawn")
+    jobs: Any = ctx.Queue()
+    results: Any = ctx.Queue()
+    for job in todo:
+        jobs.put(job)
+    for _ in range(workers):
+        jobs.put(None)
+    procs = [
+        ctx.Process(target=_worker_main, args=(cfg, jobs, results), daemon=True)
+        for _ in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    try:
+        alive = workers
+        while alive:
+            try:
+                kind, pid, payload = results.get(timeout=5.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    raise RuntimeError("all evaluation workers died without reporting") from None
+                continue
+            if kind == "error":
+                raise RuntimeError(f"evaluation worker {pid} failed:\n{payload}")
+            if kind == "exit":
+                alive -= 1
+            elif kind == "result":
+                handle(payload)
+            elif kind == "predict":
+                on_predict(payload)
+    finally:
+        deadline = time.time() + 10
+        for p in procs:
+            p.join(timeout=max(0.0, deadline - time.time()))
+            if p.is_alive():
+                p.terminate()
+
+
+# ------------------------------------------------------------------------------- evaluate
+def _check_task_fits(task: Any, policy: Any) -> None:
+    if tuple(task.state_names) != tuple(policy.state_names):
+        raise ValueError(
+            f"task '{task.name}' records a {len(task.state_names)}-dim state "
+            f"({', '.join(task.state_names[:3])}, ...), the checkpoint was trained on "
+            f"{len(policy.state_names)} dims ({', '.join(policy.state_names[:3])}, ...): "
+            "evaluate it on the task it was trained for"
+        )
+    env_actions = Embodiment.load(task.embodiment).action_dim
+    if policy.action_dim != env_actions:
+        raise ValueError(
+            f"the checkpoint's embodiment '{policy.embodiment.name}' has {policy.action_dim} "
+            f"action dims; task '{task.name}' ({task.embodiment}) takes {env_actions}"
+        )
+    names = set(task.cameras.values())
+    missing = [c for c in policy.camera_names if c not in names]
+    if missing:
+        raise ValueError(
+            f"the checkpoint needs cameras {policy.camera_names}; task '{task.name}' records "
+            f"{sorted(names)}"
+        )
+
+
+def evaluate(
+    checkpoint: str | Path,
+    task: str | Any,
+    episodes: int = 100,
+    runs: int = 3,
+    seed_offset: int = EVAL_SEED_OFFSET,
+    depth_noise_mm: float = 0.0,
+    depth_dropout: float = 0.0,
+    save_videos: int = 0,
+    *,
+    video_dir: str | Path | None = None,
+    max_steps: int | None = None,
+    workers: int | None = None,
+    num_envs: int | None = None,
+    device: str | None = None,
+    sim_backend: str | None = None,
+    asset_dir: str | Path | None = None,
+    checkpoint_root: str | Path | None = None,
+    allow_seen_seeds: bool = False,
+    use_ema: bool = True,
+    progress: bool = True,
+    json_out: str | Path | None = None,
+) -> EvalReport:
+    """Evaluate `checkpoint` on `task` (a name from `geohat-data tasks` or a TaskSpec).
+
+    Args:
+        episodes, runs: unseen episodes per run and the number of runs (paper: 100 x 3).
+        seed_offset: first evaluation seed (see the module docstring).
+        depth_noise_mm, depth_dropout: test-time depth corruptions (paper: 100 / 200 / 500 mm;
+            0.1 / 0.2 / 0.5).
+        save_videos: write MP4s of the first N episodes of run 0 into `video_dir`
+            (default: `<checkpoint folder>/eval_videos`).
+        max_steps: step limit per episode (default: the task's max_steps).
+        workers: CPU worker processes, one env each (default: min(cores, task's cpu num_envs,
+            episodes) on a CPU sim); 0 runs in this process over `num_envs` envs.
+        device: policy device in this process (workers always use the CPU).
+        sim_backend, asset_dir, checkpoint_root: as for `collect`; an MS-HAB task checks its
+            requirements first and raises MSHABRequirementsError with what is missing.
+        allow_seen_seeds: evaluate even if a seed was used for a training episode.
+        json_out: also write the report as JSON there.
+    """
+    from tqdm.auto import tqdm
+
+    from geohat_data.sources.sim.collector import rollout_spec_for_task
+    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.training.checkpoint import load_policy
+
+    t0 = time.perf_counter()
+    if episodes < 1 or runs < 1:
+        raise ValueError(f"episodes and runs must be >= 1 (got {episodes}, {runs})")
+    if not 0.0 <= depth_dropout <= 1.0:
+        raise ValueError(f"depth_dropout is a fraction in [0, 1], got {depth_dropout}")
+    if depth_noise_mm < 0:
+        raise ValueError(f"depth_noise_mm must be >= 0, got {depth_noise_mm}")
+    spec_task = get_task(task) if isinstance(task, str) else task
+    backend = sim_backend or spec_task.sim_backend
+    if spec_task.kind == "mshab":
+        from geohat_data.sources.sim.mshab_env import require_mshab
+
+        require_mshab(
+            spec_task, asset_dir=asset_dir, checkpoint_root=checkpoint_root, sim_backend=backend
+        )
+    policy = load_policy(checkpoint, device=device, use_ema=use_ema)
+    _check_task_fits(spec_task, policy)
+    policy_info = policy.describe()
+
+    seeds = eval_seeds(runs, episodes, seed_offset)
+    trained = policy.training_seeds()
+    seen = set().union(*trained.values()) if trained else set()
+    if not allow_seen_seeds:
+        overlap = sorted(seen & {s for run in seeds for s in run})
+        if overlap:
+            raise ValueError(
+                f"evaluation seeds {overlap[:5]}{'...' if len(overlap) > 5 else ''} were used for "
+                f"training episodes of {checkpoint}; choose another seed_offset"
+            )
+
+    spec = rollout_spec_for_task(
+        spec_task, asset_dir=asset_dir, checkpoint_root=checkpoint_root, sim_backend=sim_backend
+    )
+    steps_limit = int(max_steps) if max_steps is not None else spec_task.max_steps
+    vdir = None
+    if save_videos:
+        vdir = Path(video_dir) if video_dir else Path(checkpoint).resolve().parent / "eval_videos"
+    cfg = _RolloutConfig(
+        checkpoint=str(checkpoint),
+        spec=spec,
+        max_steps=steps_limit,
+        depth_noise_mm=float(depth_noise_mm),
+        depth_dropout=float(depth_dropout),
+        video_dir=str(vdir) if vdir else None,
+        use_ema=use_ema,
+    )
+    todo = [
+        EvalJob(r, k, s, video=(r == 0 and k < save_videos))
+        for r, run in enumerate(seeds)
+        for k, s in enumerate(run)
+    ]
+
+    gpu_sim = backend in ("gpu", "physx_cuda")
+    if workers is None:
+        workers = 0 if gpu_sim else min(os.cpu_count() or 1, spec_task.num_envs("cpu"), len(todo))
+    results: list[EpisodeResult] = []
+    predict_s: list[float] = []
+    bar = tqdm(
+        total=len(todo),
+        desc=f"evaluate {spec_task.name}",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+
+    def handle(result: EpisodeResult) -> None:
+        results.append(result)
+        bar.update(1)
+        bar.set_postfix(success=f"{100 * np.mean([r.success for r in results]):.0f}%")
+
+    try:
+        if workers <= 0:
+            n = num_envs or (spec_task.num_envs(backend) if gpu_sim else 1)
+            env_steps = _run_in_process(cfg, policy, n, todo, handle, predict_s.append)
+        else:
+            del policy  # each worker loads its own copy
+            _run_with_workers(cfg, workers, todo, handle, predict_s.append)
+            env_steps = None
+    finally:
+        bar.close()
+    if env_steps is None:
+        env_steps = int(sum(r.steps for r in results))
+
+    results.sort(key=lambda r: (r.run, r.index))
+    per_run = [float(np.mean([r.success for r in results if r.run == run])) for run in range(runs)]
+    report = EvalReport(
+        task=spec_task.name,
+        checkpoint=str(checkpoint),
+        episodes=episodes,
+        runs=runs,
+        seed_offset=int(seed_offset),
+        max_steps=steps_limit,
+        depth_noise_mm=float(depth_noise_mm),
+        depth_dropout=float(depth_dropout),
+        per_run=per_run,
+        mean=float(np.mean(per_run)),
+        std=float(np.std(per_run)),
+        results=results,
+        env_steps=int(env_steps),
+        wall_s=time.perf_counter() - t0,
+        predict_ms=1000 * float(np.mean(predict_s)) if predict_s else None,
+        policy=policy_info,
+        videos=[r.video for r in results if r.video],
+    )
+    if json_out is not None:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_out).write_text(json.dumps(report.to_dict(), indent=2))
+    return report

@@ -1,0 +1,184 @@
+"""Raw simulator observations -> the policy's input, exactly as GeoHATDataset serves a frame.
+
+A `ObservationConverter` takes one (batched) raw ManiSkill / MS-HAB observation dict
+(`agent/qpos`, `extra/...`, `sensor_data/<uid>/{rgb,depth}`, `sensor_param/<uid>/intrinsic_cv`)
+and returns the dataset's sample layout with a leading batch axis (see `geohat_data.dataset`):
+the state goes through `observe.state_from_obs` (what the collector records), depth through
+`geometry.pointmap_from_depth` on the full frame (what the recorder stores), then the centre crop
+and the stored state normalizer, as GeoHATDataset does for validation. The paper's test-time depth
+corruptions (`geometry.perturb_depth`) are applied to the raw depth before the PointMap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from geohat_data.dataset import Normalizer
+from geohat_data.geometry import (
+    MAX_DEPTH_M,
+    POINTMAP_SCALE,
+    center_crop_offsets,
+    perturb_depth,
+    pointmap_from_depth,
+)
+from geohat_data.sources.sim.observe import state_from_obs
+from geohat_data.sources.sim.tasks import PRIVILEGED_EXTRA_DIMS, STATE_TERM_PREFIX
+
+# Fetch's sensor uids as the dataset names them (the built-in and MS-HAB tasks' `cameras`).
+DEFAULT_CAMERAS = {"fetch_head": "head", "fetch_hand": "wrist"}
+
+
+def state_layout(state_names: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(state terms, privileged extras) whose concatenation by `observe.state_from_obs` yields a
+    state with these names, following the names' convention (`qpos_*`, `qvel_*`, `tcp_*`, then
+    `<extra>_<i>`). Raises ValueError for names outside that convention."""
+    terms: list[str] = []
+    extras: list[str] = []
+    prefix_to_term = {prefix: term for term, prefix in STATE_TERM_PREFIX.items()}
+    i = 0
+    names = list(state_names)
+    while i < len(names):
+        name = names[i]
+        extra = next((e for e in PRIVILEGED_EXTRA_DIMS if name == f"{e}_0"), None)
+        if extra is not None:
+            n = PRIVILEGED_EXTRA_DIMS[extra]
+            expected = [f"{extra}_{k}" for k in range(n)]
+            if names[i : i + n] != expected:
+                raise ValueError(f"state names {names[i : i + n]} are not {expected}")
+            extras.append(extra)
+            i += n
+            continue
+        term = next((t for p, t in prefix_to_term.items() if name.startswith(p)), None)
+        if term is None or extras:
+            raise ValueError(
+                f"state name {name!r} (dim {i}) follows no known state term "
+                f"({sorted(STATE_TERM_PREFIX)}) or comes after a privileged extra; pass "
+                "state_terms / privileged_extras explicitly"
+            )
+        if term in terms:
+            raise ValueError(f"state term {term!r} appears twice (dim {i}, {name!r})")
+        terms.append(term)
+        prefix = STATE_TERM_PREFIX[term]
+        while i < len(names) and names[i].startswith(prefix):
+            i += 1
+    return terms, extras
+
+
+def quantize_pointmap(pointmap: np.ndarray, scale: float) -> np.ndarray:
+    """A PointMap as a store with a fixed-scale int16 codec returns it: the same arithmetic as
+    numcodecs' FixedScaleOffset (offset 0) encoding then decoding, so values match bit for bit."""
+    q = np.around(pointmap * np.float32(scale)).astype(np.int16)
+    return (q / scale).astype(np.float32)
+
+
+def _numpy(x: Any) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+@dataclass
+class ObservationConverter:
+    """Raw env observation (batched over N envs) -> dataset-format policy input.
+
+    cameras: env sensor uid -> dataset camera name, in the policy's camera order.
+    depth_noise_mm / depth_dropout: the paper's test-time corruptions of the raw depth
+    (Gaussian noise, std in mm; fraction of all pixels dropped in random rectangles), drawn from
+    the per-env generators given to `__call__`.
+    pointmap_quant_scale: the training stores' PointMap quantization (their layout's
+    `fixed_scale`: values kept as round(x * scale) in int16, 5000 = steps of 1 mm), applied here
+    the same way so the policy sees what it was trained on (None: exact floats).
+    """
+
+    cameras: Mapping[str, str]
+    state_normalizer: Normalizer
+    state_terms: Sequence[str] = ("qpos", "qvel", "tcp_pose_wrt_base")
+    privileged_extras: Sequence[str] = ()
+    crop_size: int = 126
+    rgb_dtype: str = "uint8"
+    pointmap_scale: float = POINTMAP_SCALE
+    max_depth_m: float = MAX_DEPTH_M
+    depth_noise_mm: float = 0.0
+    depth_dropout: float = 0.0
+    pointmap_quant_scale: float | None = None
+
+    @property
+    def perturbs(self) -> bool:
+        return self.depth_noise_mm > 0 or self.depth_dropout > 0
+
+    def state(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """(N, S) normalized state of a raw observation."""
+        raw = state_from_obs(obs, list(self.state_terms), list(self.privileged_extras))
+        if raw.shape[1] != self.state_normalizer.dim:
+            raise ValueError(
+                f"the env's observation gives a {raw.shape[1]}-dim state (terms "
+                f"{list(self.state_terms)}, extras {list(self.privileged_extras)}), the policy "
+                f"was trained on {self.state_normalizer.dim} dims"
+            )
+        return self.state_normalizer.normalize(raw)
+
+    def __call__(
+        self,
+        obs: Mapping[str, Any],
+        rngs: Sequence[np.random.Generator] | None = None,
+        rows: Sequence[int] | None = None,
+    ) -> dict[str, Any]:
+        """The dataset sample layout with a batch axis over `rows` (default: every env).
+
+        rngs: one generator per selected row, required when a depth corruption is on."""
+        sensors, params = obs["sensor_data"], obs["sensor_param"]
+        state = self.state(obs)
+        sel = np.arange(state.shape[0]) if rows is None else np.asarray(rows, dtype=np.int64)
+        if self.perturbs and (rngs is None or len(rngs) != len(sel)):
+            raise ValueError("depth perturbations need one numpy Generator per converted env")
+        out: dict[str, Any] = {"rgb": {}, "pointmap": {}, "pointmap_valid": {}}
+        c = self.crop_size
+        for uid, name in self.cameras.items():
+            if uid not in sensors:
+                raise KeyError(f"observation has no sensor_data/{uid} (has: {sorted(sensors)})")
+            rgb = _numpy(sensors[uid]["rgb"])[sel]
+            depth = _numpy(sensors[uid]["depth"])[sel]
+            if depth.ndim == 4:
+                depth = depth[..., 0]
+            K = _numpy(params[uid]["intrinsic_cv"]).astype(np.float32)
+            K = np.broadcast_to(K, (state.shape[0], 3, 3))[sel] if K.ndim == 3 else K
+            if self.perturbs:
+                depth = np.stack(
+                    [
+                        perturb_depth(
+                            d,
+                            rng=g,
+                            noise_sigma_mm=self.depth_noise_mm,
+                            dropout_fraction=self.depth_dropout,
+                        )
+                        for d, g in zip(depth, rngs, strict=True)
+                    ]
+                )
+            # The full frame first, as the recorder stores it; the crop of a PointMap needs no
+            # intrinsics change because its points are already in the camera frame.
+            pm, valid = pointmap_from_depth(
+                depth, K, scale=self.pointmap_scale, max_depth_m=self.max_depth_m
+            )
+            if self.pointmap_quant_scale:
+                pm = quantize_pointmap(pm, self.pointmap_quant_scale)
+            top, left = center_crop_offsets(depth.shape[-2:], c)
+            rgb_c = np.ascontiguousarray(
+                rgb[:, top : top + c, left : left + c, :].transpose(0, 3, 1, 2)
+            )
+            im = torch.from_numpy(rgb_c.astype(np.uint8, copy=False))
+            if self.rgb_dtype == "float32":
+                im = torch.div(im, 255.0)
+            out["rgb"][name] = im
+            out["pointmap"][name] = torch.from_numpy(
+                np.ascontiguousarray(pm[:, top : top + c, left : left + c])
+            )
+            out["pointmap_valid"][name] = torch.from_numpy(
+                np.ascontiguousarray(valid[:, top : top + c, left : left + c])
+            )
+        out["state"] = torch.from_numpy(np.ascontiguousarray(state[sel]))
+        return out

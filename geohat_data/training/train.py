@@ -1,0 +1,467 @@
+"""`train`: one GeoHAT training run over one or more datasets, resumable from its own folder.
+
+Layout of a run folder::
+
+    <out_dir>/run.json                  config, datasets and dimensions of the run (first start)
+    <out_dir>/checkpoints/last.ckpt     the latest state (weights, optimizer, EMA, normalizers...)
+    <out_dir>/checkpoints/best.ckpt     lowest validation loss (EMA weights), when validating
+    <out_dir>/logs/version_<n>/metrics.csv   losses, learning rate (one version per start)
+    <out_dir>/train_summary.json        what the last start did
+
+Rerunning on the same folder resumes from last.ckpt (Lightning restores the step, optimizer,
+scheduler and EMA); a different model, cameras, horizon or dataset list is refused with the
+differing keys named.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from geohat_data.config import ConfigError
+
+LAST_CHECKPOINT = "last.ckpt"
+# Run-defining keys of the checkpoint payload: a rerun on the same folder must agree on these.
+_RUN_KEYS = (
+    "model_config",
+    "state_dim",
+    "arm_dim",
+    "base_dim",
+    "camera_names",
+    "horizon",
+    "n_action_steps",
+    "crop_size",
+)
+
+
+@dataclass
+class TrainResult:
+    """What one call of `train` did."""
+
+    out_dir: str
+    checkpoint: str
+    global_step: int
+    start_step: int
+    steps_this_run: int
+    train_loss: float | None
+    val_loss: float | None
+    val_action_mse: float | None
+    wall_s: float
+    samples_per_s: float | None
+    precision: str
+    devices: int
+    loss_history: list[tuple[int, float]] = field(default_factory=list)
+    parameter_counts: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        def fmt(x: float | None) -> str:
+            return "-" if x is None else f"{x:.4g}"
+
+        resumed = f" (resumed at step {self.start_step})" if self.start_step else ""
+        sps = "-" if self.samples_per_s is None else f"{self.samples_per_s:.1f}"
+        return (
+            f"{self.out_dir}: step {self.global_step}{resumed}; train loss {fmt(self.train_loss)}, "
+            f"val loss {fmt(self.val_loss)} (EMA), val action MSE {fmt(self.val_action_mse)}; "
+            f"{self.steps_this_run} steps in {self.wall_s:.0f} s, {sps} samples/s "
+            f"({self.precision}, {self.devices} device(s)); checkpoint {self.checkpoint}"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def resolve_precision(precision: str | None, accelerator: str) -> str:
+    """Lightning precision: 'auto' -> bf16-mixed on a bf16-capable GPU, 32-true otherwise."""
+    gpu = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+    if precision in (None, "auto"):
+        return "bf16-mixed" if gpu and torch.cuda.is_bf16_supported() else "32-true"
+    if precision == "32":
+        return "32-true"
+    if not gpu and precision in ("bf16-mixed", "16-mixed"):
+        # Mixed precision on CPU is slower than fp32 for these shapes and only half-supported.
+        return "32-true"
+    return str(precision)
+
+
+def _expected_world_size(devices: Any, accelerator: str) -> int:
+    gpu = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+    if isinstance(devices, int):
+        return max(1, devices if devices > 0 else (torch.cuda.device_count() if gpu else 1))
+    if isinstance(devices, (list, tuple)):
+        return max(1, len(devices))
+    if str(devices) in ("auto", "-1"):
+        return max(1, torch.cuda.device_count()) if gpu else 1
+    return max(1, len(str(devices).split(","))) if "," in str(devices) else max(1, int(devices))
+
+
+def _load_config(
+    config: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None
+) -> tuple[dict[str, Any], str]:
+    from geohat_data.policy import PolicyConfig, load_train_config
+
+    if isinstance(config, Mapping):
+        cfg = copy.deepcopy(dict(config))
+        if overrides:
+            raise ValueError("overrides apply to a config name or file, not to a loaded dict")
+        if "model" not in cfg or "training" not in cfg:
+            raise ConfigError(
+                "a config dict needs 'model' and 'training' sections (as load_train_config returns)"
+            )
+        cfg["model"] = PolicyConfig.from_dict(cfg["model"]).to_dict()
+        return cfg, "<dict>"
+    return load_train_config(config, overrides), str(config)
+
+
+def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        out = []
+        for k in sorted(set(a) | set(b), key=str):
+            out += _differences(a.get(k), b.get(k), f"{prefix}{k}/")
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        a, b = list(a), list(b)
+    return [] if a == b else [f"{prefix.rstrip('/')}: {a!r} -> {b!r}"]
+
+
+def _without_weights(model_cfg: Any) -> Any:
+    if not isinstance(model_cfg, Mapping):
+        return model_cfg
+    out = copy.deepcopy(dict(model_cfg))
+    out.get("vision", {}).pop("weights", None)
+    return out
+
+
+def _check_resume(last: Path, meta: Mapping[str, Any]) -> int:
+    """The step of `last`, after checking it belongs to the same run as `meta`."""
+    from geohat_data.training.checkpoint import read_checkpoint
+
+    loaded = read_checkpoint(last)
+    diffs = []
+    for key in _RUN_KEYS:
+        old_value, new_value = loaded.meta.get(key), meta.get(key)
+        if key == "model_config":
+            # Where the backbone weights came from does not matter once they are in the run.
+            old_value, new_value = _without_weights(old_value), _without_weights(new_value)
+        diffs += _differences(old_value, new_value, f"{key}/")
+    old = [d["path"] for d in loaded.meta.get("datasets", [])]
+    new = [d["path"] for d in meta.get("datasets", [])]
+    if old != new:
+        diffs.append(f"datasets: {old} -> {new}")
+    elif loaded.meta.get("normalizers") != meta.get("normalizers"):
+        changed = _differences(loaded.meta.get("normalizers"), meta.get("normalizers"))
+        diffs.append(
+            "normalizers: the stores' statistics differ from when the run started (episodes "
+            f"added or removed?), e.g. {changed[0] if changed else '?'}"
+        )
+    if diffs:
+        shown = "\n  ".join(diffs[:12])
+        raise ConfigError(
+            f"{last}: this run folder was trained with another setup; refusing to resume with:\n"
+            f"  {shown}\nuse a new --out folder (or the original config and datasets)"
+        )
+    return loaded.global_step
+
+
+class _RunMonitor:
+    """Callback (built lazily, Lightning is imported inside): loss history and throughput."""
+
+    @staticmethod
+    def make(batch_size: int) -> Any:
+        import lightning.pytorch as pl
+
+        class RunMonitor(pl.Callback):
+            def __init__(self) -> None:
+                self.history: list[tuple[int, float]] = []
+                self.t_first: float | None = None
+                self.t_last: float | None = None
+                self.steps_timed = 0
+                self.batch_size = batch_size
+
+            def on_train_batch_end(
+                self, trainer: Any, pl_module: Any, outputs: Any, batch: Any, batch_idx: int
+            ) -> None:
+                now = time.perf_counter()
+                loss = outputs["loss"] if isinstance(outputs, Mapping) else outputs
+                if loss is not None:
+                    self.history.append((int(trainer.global_step), float(loss.detach())))
+                # The first step (allocations, worker start-up) is left out of the timing.
+                if self.t_first is None:
+                    self.t_first = now
+                else:
+                    self.steps_timed += 1
+                    self.t_last = now
+
+            def samples_per_s(self, world_size: int) -> float | None:
+                if not self.steps_timed or self.t_first is None or self.t_last is None:
+                    return None
+                dt = self.t_last - self.t_first
+                return self.steps_timed * self.batch_size * world_size / dt if dt > 0 else None
+
+        return RunMonitor()
+
+
+def train(
+    dataset_paths: str | Path | Sequence[str | Path],
+    config: str | Path | Mapping[str, Any] = "geohat_paper",
+    out_dir: str | Path = "runs/geohat",
+    *,
+    max_steps: int | None = None,
+    devices: int | str | Sequence[int] = "auto",
+    accelerator: str = "auto",
+    strategy: str = "auto",
+    precision: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    batch_size: int | None = None,
+    num_workers: int | None = None,
+    backbone_weights: str | Path | None = None,
+    cache: str = "auto",
+    cache_dir: str | Path | None = None,
+    limit_val_batches: int | float = 20,
+    val_sample_batches: int = 1,
+    final_validation: bool = True,
+    resume: bool = True,
+    progress: bool = True,
+    max_time_s: float | None = None,
+    callbacks: Sequence[Any] = (),
+) -> TrainResult:
+    """Train GeoHAT on `dataset_paths` with `config` (a pipelines/train name, a file, or a dict
+    from `load_train_config`), writing checkpoints under `out_dir`.
+
+    Args:
+        max_steps: optimizer steps in total (default: the config's training/max_steps); the
+            cosine schedule spans them. On resume, training continues up to this step.
+        devices, accelerator, strategy: Lightning's (several GPUs: devices=N, strategy "auto"
+            picks DDP; each rank takes every world_size-th batch of the shared order).
+        precision: Lightning precision; None uses the config's ('auto': bf16-mixed on GPU,
+            fp32 on CPU).
+        overrides: dotted config keys, e.g. {"model.geometry.input": "none"}.
+        batch_size, num_workers: override the config's training values.
+        backbone_weights: DINOv2 weights file (.pth / .safetensors) for a fresh start (default:
+            the config's model/vision/weights); a resumed run has them in its checkpoint.
+        cache: "ram", "mmap" or "auto" (RAM while the data takes under a quarter of it).
+        limit_val_batches: validation batches per validation (int) or fraction (float).
+        final_validation: validate the EMA weights once more after the last step.
+        resume: continue from <out_dir>/checkpoints/last.ckpt when it exists; False refuses to
+            touch a folder that already holds one.
+        max_time_s: stop after this much wall time (the checkpoint is still written).
+
+    Returns a TrainResult; the checkpoint alone rebuilds the policy (`load_policy`).
+    """
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    from geohat_data.training.datamodule import GeoHATDataModule, choose_cache
+    from geohat_data.training.module import GeoHATLitModule
+
+    t0 = time.perf_counter()
+    cfg, config_name = _load_config(config, overrides)
+    training = cfg["training"]
+    if max_steps is not None:
+        training["max_steps"] = int(max_steps)
+    if batch_size is not None:
+        training["batch_size"] = int(batch_size)
+    if num_workers is not None:
+        training["num_workers"] = int(num_workers)
+    if backbone_weights is not None:
+        cfg["model"]["vision"]["weights"] = str(backbone_weights)
+    total_steps = int(training["max_steps"])
+
+    out = Path(out_dir)
+    ckpt_dir = out / "checkpoints"
+    last = ckpt_dir / LAST_CHECKPOINT
+    if last.exists() and not resume:
+        raise FileExistsError(
+            f"{out}: holds a run ({last}); rerun with resume to continue it, or choose a new folder"
+        )
+
+    paths = [dataset_paths] if isinstance(dataset_paths, (str, Path)) else list(dataset_paths)
+    paths = [Path(p) for p in paths]
+    for p in paths:
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: no such dataset")
+    world = _expected_world_size(devices, accelerator)
+    if cache == "auto":
+        cache = choose_cache(paths, training["cameras"], world_size=world)
+    dm = GeoHATDataModule.from_config(
+        paths, training, cache=cache, cache_dir=cache_dir, progress=None if progress else False
+    )
+    dm.setup("fit")
+    train_set = dm.train_set
+    assert train_set is not None
+    meta = {
+        "config_name": config_name,
+        "description": cfg.get("description", ""),
+        "model_config": cfg["model"],
+        "training_config": training,
+        "state_dim": dm.state_dim,
+        "arm_dim": dm.arm_dim,
+        "base_dim": dm.base_dim,
+        "camera_names": dm.camera_names,
+        "horizon": int(training["horizon"]),
+        "n_action_steps": int(training["n_action_steps"]),
+        "crop_size": int(training["crop_size"]),
+        "rgb_dtype": train_set.rgb_dtype,
+        "image_size": list(train_set.image_size),
+        "pointmap": {
+            "scale": train_set.pointmap_scale,
+            "max_depth_m": train_set.max_depth_m,
+            "quant_scale": _pointmap_quant_scale(paths),
+        },
+        "normalizers": dm.normalizers_dict(),
+        "datasets": dm.dataset_summary(),
+        "split": {
+            "val_fraction": dm.val_fraction,
+            "split_seed": dm.split_seed,
+            "train_episodes": train_set.num_episodes,
+            "val_episodes": dm.val_set.num_episodes if dm.val_set is not None else 0,
+            "train_samples": len(train_set),
+            "val_samples": len(dm.val_set) if dm.val_set is not None else 0,
+        },
+    }
+    start_step = _check_resume(last, meta) if last.exists() else 0
+
+    pl.seed_everything(int(training["seed"]) + start_step, workers=True, verbose=False)
+    module = GeoHATLitModule(
+        meta, val_sample_batches=val_sample_batches, load_pretrained=not start_step
+    )
+
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / "run.json").exists():
+        (out / "run.json").write_text(
+            json.dumps(
+                {k: meta[k] for k in meta if k not in ("normalizers", "datasets")}
+                | {"datasets": [d["path"] for d in meta["datasets"]]},
+                indent=2,
+            )
+        )
+
+    prec = resolve_precision(
+        precision if precision is not None else training["precision"], accelerator
+    )
+    every = int(training["checkpoint_every_steps"])
+    ckpt_cb = ModelCheckpoint(
+        dirpath=ckpt_dir,
+        filename="step{step:07d}",
+        auto_insert_metric_name=False,
+        save_last=True,
+        save_top_k=0,
+        every_n_train_steps=every,
+    )
+    cbs: list[Any] = [ckpt_cb, LearningRateMonitor(logging_interval="step")]
+    if dm.has_val:
+        cbs.append(
+            ModelCheckpoint(
+                dirpath=ckpt_dir,
+                filename="best",
+                monitor="val/loss",
+                mode="min",
+                save_top_k=1,
+                auto_insert_metric_name=False,
+                enable_version_counter=False,
+            )
+        )
+    monitor = _RunMonitor.make(int(training["batch_size"]))
+    cbs.append(monitor)
+    cbs.extend(callbacks)
+    val_every = int(training["val_every_steps"])
+    # Lightning warns when an epoch has fewer batches than the logging interval (small datasets).
+    batches_per_epoch = max(1, len(train_set) // (int(training["batch_size"]) * world))
+    log_every = max(1, min(int(training["log_every_steps"]), batches_per_epoch))
+    trainer = pl.Trainer(
+        accelerator=accelerator,
+        devices=devices,
+        strategy=strategy,
+        precision=prec,
+        max_steps=total_steps,
+        max_epochs=-1,
+        max_time={"seconds": float(max_time_s)} if max_time_s else None,
+        val_check_interval=val_every if dm.has_val else None,
+        check_val_every_n_epoch=None,
+        limit_val_batches=limit_val_batches if dm.has_val else 0,
+        num_sanity_val_steps=0,
+        log_every_n_steps=log_every,
+        gradient_clip_val=training.get("grad_clip_norm"),
+        callbacks=cbs,
+        logger=CSVLogger(str(out), name="logs"),
+        default_root_dir=str(out),
+        enable_progress_bar=progress,
+        enable_model_summary=progress,
+        use_distributed_sampler=False,
+    )
+    if start_step >= total_steps:
+        # Nothing left to do; Lightning would still rebuild the loaders and write a checkpoint.
+        train_loss = None
+    else:
+        with warnings.catch_warnings():
+            # A resumed run restarts its epoch's batch order (the step count, optimizer,
+            # schedule and EMA are restored); Lightning warns about exactly that.
+            warnings.filterwarnings("ignore", message=".*dataloader is not resumable.*")
+            trainer.fit(module, datamodule=dm, ckpt_path=str(last) if start_step else None)
+        train_loss = _metric(trainer, "train/loss")
+    val_loss = val_mse = None
+    if final_validation and dm.has_val and start_step < total_steps:
+        metrics = trainer.validate(module, datamodule=dm, verbose=False)
+        if metrics:
+            val_loss = metrics[0].get("val/loss")
+            val_mse = metrics[0].get("val/action_mse")
+    steps_done = int(trainer.global_step) if start_step < total_steps else start_step
+    result = TrainResult(
+        out_dir=str(out),
+        checkpoint=str(last),
+        global_step=max(steps_done, start_step),
+        start_step=start_step,
+        steps_this_run=max(0, steps_done - start_step),
+        train_loss=train_loss,
+        val_loss=None if val_loss is None else float(val_loss),
+        val_action_mse=None if val_mse is None else float(val_mse),
+        wall_s=time.perf_counter() - t0,
+        samples_per_s=monitor.samples_per_s(int(trainer.world_size)),
+        precision=prec,
+        devices=int(trainer.world_size),
+        loss_history=monitor.history,
+        parameter_counts=_parameter_counts(module.policy),
+    )
+    if trainer.is_global_zero:
+        summary = result.to_dict()
+        summary.pop("loss_history")
+        (out / "train_summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    return result
+
+
+def _pointmap_quant_scale(paths: Sequence[Path]) -> float | None:
+    """The fixed scale the stores' layout quantizes PointMaps with (None: stored exactly);
+    pooled stores must agree, or live PointMaps could not match all of them."""
+    from geohat_data.store.reader import open_store
+
+    scales = set()
+    for p in paths:
+        layout = open_store(p).attrs["geohat_format"]["layout"]
+        codec = layout["codecs"][layout["camera_arrays"]["pointmap"]["codec"]]
+        fixed = codec.get("fixed_scale")
+        scales.add(float(fixed["scale"]) if fixed else None)
+    if len(scales) > 1:
+        raise ValueError(f"the stores quantize PointMaps differently ({sorted(map(str, scales))})")
+    return scales.pop()
+
+
+def _metric(trainer: Any, key: str) -> float | None:
+    value = trainer.callback_metrics.get(key)
+    return None if value is None else float(value)
+
+
+def _parameter_counts(policy: Any) -> dict[str, Any]:
+    counts = getattr(policy, "parameter_counts", None)
+    try:
+        raw = counts() if callable(counts) else {}
+    except Exception:  # a report, never a reason to fail a finished run
+        raw = {}
+    return json.loads(json.dumps(raw, default=int))

@@ -1,0 +1,172 @@
+"""Evaluation: a live env observation converted for the policy equals what GeoHATDataset serves
+for the same recorded frame; depth corruptions; `evaluate` end to end on a built-in task.
+
+Two episodes of `builtin_pick_cube` are collected once (real env, scripted expert, real store);
+a tiny GeoHAT is trained a few steps on one of them, validated on the other.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+pytestmark = [pytest.mark.render, pytest.mark.slow]
+
+TASK = "builtin_pick_cube"
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sources.sim.tasks import get_task
+
+    path = tmp_path_factory.mktemp("data") / "pick.zarr"
+    report = collect(
+        rollout_spec_for_task(get_task(TASK)), path, episodes=2, workers=0, progress=False
+    )
+    assert report.committed == 2, report.summary()
+    return path
+
+
+@pytest.fixture(scope="module")
+def run(store: Path, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    from geohat_data.training import train
+
+    out = tmp_path_factory.mktemp("run")
+    return train(
+        store,
+        "geohat_cpu_tiny",
+        out,
+        max_steps=4,
+        batch_size=8,
+        num_workers=0,
+        progress=False,
+        limit_val_batches=2,
+        overrides={"training.val_every_steps": 2, "training.checkpoint_every_steps": 2},
+    )
+
+
+def test_training_validates_with_ema_and_keeps_the_best(run: Any) -> None:
+    assert run.val_loss is not None and np.isfinite(run.val_loss)
+    assert run.val_action_mse is not None and np.isfinite(run.val_action_mse)
+    ckpt_dir = Path(run.checkpoint).parent
+    assert (ckpt_dir / "best.ckpt").is_file() and (ckpt_dir / "last.ckpt").is_file()
+    metrics = (ckpt_dir.parent / "logs" / "version_0" / "metrics.csv").read_text()
+    assert "val/loss" in metrics.splitlines()[0]
+
+
+def test_env_observation_converts_to_the_dataset_frame(store: Path, run: Any) -> None:
+    """Replay episode 0 from its seed with its recorded actions: at every compared step the live
+    observation, converted for the policy, equals the dataset's centre-cropped, normalized
+    frame exactly (RGB, PointMap, validity, state)."""
+    from geohat_data.dataset import GeoHATDataset
+    from geohat_data.sources.sim.collector import make_env, rollout_spec_for_task
+    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.store.reader import open_store
+    from geohat_data.training import load_policy
+
+    spec = rollout_spec_for_task(get_task(TASK))
+    ds = GeoHATDataset(store, split="all", random_crop=False)
+    reader = open_store(store)
+    seed = reader.episode_meta(0)["seed"]
+    actions = reader.read("action", 0, reader.episode_lengths[0])
+    policy = load_policy(run.checkpoint, device="cpu")
+    converter = policy.make_converter(spec.cameras)
+    env = make_env(spec)
+    try:
+        obs, _ = env.reset(seed=seed)
+        compare = {0, 1, 5}
+        for t in range(max(compare) + 1):
+            if t in compare:
+                live = converter(obs)
+                want = ds.get_batch([t])  # episode 0 starts at sample 0
+                for key in ("rgb", "pointmap", "pointmap_valid"):
+                    for cam in ("head", "wrist"):
+                        assert torch.equal(live[key][cam], want[key][cam]), (t, key, cam)
+                assert torch.equal(live["state"], want["state"]), t
+                # The policy's own entry point gives the same input from either form.
+                via_raw = policy.policy_input(obs)
+                via_ds = policy.policy_input(want)
+                assert torch.equal(via_raw["pointmap"]["head"], via_ds["pointmap"]["head"])
+                assert torch.equal(via_raw["state"], via_ds["state"])
+            obs, *_ = env.step(actions[t])
+        raw = obs
+    finally:
+        env.close()
+
+    # Test-time corruptions of the raw depth: reproducible from the generator, noise moves the
+    # valid points, dropout removes at least the asked fraction of all pixels.
+    clean = converter(raw)
+    noisy_conv = policy.make_converter(spec.cameras, depth_noise_mm=100.0)
+    a = noisy_conv(raw, rngs=[np.random.default_rng(1)])
+    b = noisy_conv(raw, rngs=[np.random.default_rng(1)])
+    assert torch.equal(a["pointmap"]["head"], b["pointmap"]["head"])
+    both = clean["pointmap_valid"]["head"] & a["pointmap_valid"]["head"]
+    dz_m = (a["pointmap"]["head"][..., 2] - clean["pointmap"]["head"][..., 2])[both] / 0.2
+    assert 0.07 < float(dz_m.std()) < 0.13  # ~100 mm, a few clipped at the valid range
+    drop_conv = policy.make_converter(spec.cameras, depth_dropout=0.5)
+    d = drop_conv(raw, rngs=[np.random.default_rng(2)])
+    assert torch.equal(d["rgb"]["head"], clean["rgb"]["head"])
+    lost = (clean["pointmap_valid"]["wrist"] & ~d["pointmap_valid"]["wrist"]).float().mean()
+    kept_extra = (~clean["pointmap_valid"]["wrist"] & d["pointmap_valid"]["wrist"]).any()
+    assert not kept_extra and float(d["pointmap_valid"]["wrist"].float().mean()) <= 0.5 + 0.03
+    assert float(lost) >= 0.4 * float(clean["pointmap_valid"]["wrist"].float().mean())
+    with pytest.raises(ValueError, match="Generator"):
+        drop_conv(raw)
+
+
+def test_evaluate_end_to_end_on_a_builtin_task(run: Any, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from geohat_data.training import EVAL_SEED_OFFSET, evaluate
+    from geohat_data.training.cli import evaluate_cmd
+
+    report = evaluate(
+        run.checkpoint,
+        TASK,
+        episodes=1,
+        runs=2,
+        max_steps=12,
+        workers=0,
+        save_videos=1,
+        video_dir=tmp_path / "videos",
+        progress=False,
+        depth_dropout=0.1,
+        json_out=tmp_path / "report.json",
+    )
+    assert [r.seed for r in report.results] == [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + 100_000]
+    assert all(r.steps <= 12 for r in report.results)
+    assert report.env_steps == sum(r.steps for r in report.results)
+    assert len(report.per_run) == 2 and 0.0 <= report.mean <= 1.0
+    assert report.std == pytest.approx(np.std(report.per_run))
+    assert report.predict_ms is not None  # the policy predicted (every 8 steps)
+    assert len(report.videos) == 1 and Path(report.videos[0]).stat().st_size > 1000
+    saved = json.loads((tmp_path / "report.json").read_text())
+    assert saved["task"] == TASK and len(saved["results"]) == 2
+    assert "success" in report.summary() and "±" in report.summary()
+
+    # Seeds of training episodes are refused (collection started at seed 0).
+    with pytest.raises(ValueError, match="training episodes"):
+        evaluate(run.checkpoint, TASK, episodes=2, runs=1, seed_offset=0, workers=0, progress=False)
+    # The command: a policy for a 31-dim state does not run on the 41-dim place task.
+    out = CliRunner().invoke(
+        evaluate_cmd,
+        ["--checkpoint", run.checkpoint, "--task", "builtin_place_cube", "--no-progress"],
+    )
+    assert out.exit_code == 2 and "41-dim state" in out.output
+    out = CliRunner().invoke(evaluate_cmd, ["--checkpoint", run.checkpoint, "--task", "nope"])
+    assert out.exit_code == 2 and "no task named 'nope'" in out.output
+    # An MS-HAB task without MS-HAB installed stops before building anything, saying what is
+    # missing and how to get it.
+    assets = tmp_path / "assets"
+    out = CliRunner().invoke(
+        evaluate_cmd,
+        ["--checkpoint", run.checkpoint, "--task", "open_fridge", "--asset-dir", str(assets)],
+    )
+    assert out.exit_code == 2 and "download_asset ReplicaCAD" in out.output
+    assert not assets.exists()

@@ -1,0 +1,273 @@
+"""Training: the tiny config overfits demonstrations collected in a built-in scene, checkpoints
+round-trip into a runnable policy, reruns resume, and the `train` command drives it all.
+
+One episode of `builtin_pick_cube` is collected once for the module (real env, scripted expert,
+real store); every run trains the real tiny GeoHAT on it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+pytestmark = [pytest.mark.render, pytest.mark.slow]
+
+TASK = "builtin_pick_cube"
+CONFIG = "geohat_cpu_tiny"
+# The tiny config's schedule is the paper's (lr 1e-4, 500 warmup steps, 30k steps); a short CPU
+# test takes a larger step and a short warmup so 200 steps are enough to overfit.
+FAST = {"training.optimizer.lr": 3e-3, "training.lr_scheduler.warmup_steps": 10}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sources.sim.tasks import get_task
+
+    path = tmp_path_factory.mktemp("data") / "pick.zarr"
+    report = collect(
+        rollout_spec_for_task(get_task(TASK)), path, episodes=1, workers=0, progress=False
+    )
+    assert report.committed == 1, report.summary()
+    return path
+
+
+def _capture() -> Any:
+    """A callback keeping the LightningModule after training (to compare with the checkpoint)."""
+    import lightning.pytorch as pl
+
+    class Capture(pl.Callback):
+        module: Any = None
+
+        def on_train_end(self, trainer: Any, pl_module: Any) -> None:
+            self.module = pl_module
+
+    return Capture()
+
+
+@pytest.fixture(scope="module")
+def overfit_run(store: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    from geohat_data.training import train
+
+    capture = _capture()
+    out = tmp_path_factory.mktemp("overfit")
+    result = train(
+        store,
+        CONFIG,
+        out,
+        max_steps=200,
+        batch_size=16,
+        num_workers=0,
+        progress=False,
+        overrides={**FAST, "training.val_fraction": 0.0},
+        callbacks=[capture],
+    )
+    return {"result": result, "module": capture.module, "out": out}
+
+
+def test_tiny_config_overfits_collected_demos(overfit_run: dict[str, Any]) -> None:
+    result = overfit_run["result"]
+    losses = np.array([loss for _, loss in result.loss_history])
+    assert len(losses) == 200 and result.global_step == 200
+    first, last = losses[:5].mean(), losses[-20:].mean()
+    assert first / last >= 10.0, f"training loss fell only {first / last:.1f}x ({first} -> {last})"
+    assert np.isfinite(losses).all()
+
+
+def test_checkpoint_round_trips_into_a_runnable_policy(
+    overfit_run: dict[str, Any], store: Path
+) -> None:
+    from geohat_data.dataset import GeoHATDataset
+    from geohat_data.policy import load_train_config
+    from geohat_data.training import load_policy
+
+    ckpt = Path(overfit_run["result"].checkpoint)
+    assert ckpt.name == "last.ckpt" and ckpt.is_file()
+    module = overfit_run["module"]
+    ds = GeoHATDataset(store, split="all", random_crop=False)
+    batch = ds.get_batch(np.arange(0, len(ds), 7))
+
+    def predict(policy: Any) -> dict[str, torch.Tensor]:
+        return policy.predict_action(batch, generator=torch.Generator().manual_seed(3))
+
+    module.eval()
+    raw_expected = predict(module.policy)
+    module.swap_in_ema()
+    ema_expected = predict(module.policy)
+    module.swap_out_ema()
+    # EMA and raw weights really differ after 200 steps (else the test below proves nothing).
+    assert not torch.allclose(raw_expected["action_arm"], ema_expected["action_arm"])
+
+    for use_ema, expected in ((True, ema_expected), (False, raw_expected)):
+        runnable = load_policy(ckpt, device="cpu", use_ema=use_ema)
+        got = runnable.predict_normalized(batch, generator=torch.Generator().manual_seed(3))
+        for key in ("action_arm", "action_base"):
+            torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6)
+
+    runnable = load_policy(ckpt, device="cpu")
+    assert runnable.global_step == 200
+    norms = ds.normalizers_dict()
+    assert runnable.state_normalizer.to_dict() == norms["state"]
+    assert runnable.action_normalizer.to_dict() == norms["action"]
+    assert runnable.embodiment.to_attrs() == norms["embodiment"]
+    assert runnable.meta["model_config"] == load_train_config(CONFIG)["model"]
+    assert runnable.meta["training_config"]["optimizer"]["lr"] == FAST["training.optimizer.lr"]
+    assert runnable.camera_names == ["head", "wrist"] and runnable.horizon == 16
+    seeds = runnable.training_seeds()[TASK]
+    assert len(seeds) == 1
+
+    # Unnormalized actions: the stored action normalizer inverted, arm and base put back at
+    # their dims of the 13-dim Fetch action.
+    chunk = runnable.predict_chunk(batch, generator=torch.Generator().manual_seed(3))
+    assert chunk.shape == (len(batch["state"]), 16, 13)
+    expected_raw = ds.unnormalize_action(
+        ema_expected["action_arm"].numpy(), ema_expected["action_base"].numpy()
+    )
+    np.testing.assert_allclose(chunk, np.clip(expected_raw, -1, 1), atol=1e-6)
+
+
+def test_receding_horizon_predicts_every_n_action_steps(
+    overfit_run: dict[str, Any], store: Path
+) -> None:
+    from geohat_data.dataset import GeoHATDataset
+    from geohat_data.training import load_policy
+
+    runnable = load_policy(Path(overfit_run["result"].checkpoint), device="cpu")
+    ds = GeoHATDataset(store, split="all", random_crop=False)
+    obs = ds.get_batch([0, 1])
+    calls: list[int] = []
+    original = runnable.predict_chunk
+
+    def counting(*args: Any, **kwargs: Any) -> np.ndarray:
+        out = original(*args, **kwargs)
+        calls.append(out.shape[0])
+        return out
+
+    runnable.predict_chunk = counting  # type: ignore[method-assign]
+    gen = torch.Generator().manual_seed(0)
+    executed = np.stack([runnable.act(obs, generator=gen) for _ in range(17)])
+    assert calls == [2, 2, 2]  # steps 0, 8 and 16, for both envs at once
+    expected = original(obs, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(executed[:8].transpose(1, 0, 2), expected[:, :8], atol=1e-6)
+    # One env reset: only that env predicts at the next step.
+    runnable.reset(env_ids=[1])
+    runnable.act(obs, generator=gen)
+    assert calls[-1] == 1
+
+
+def test_rerun_resumes_the_step_count_and_ema(store: Path, tmp_path: Path) -> None:
+    from geohat_data.config import ConfigError
+    from geohat_data.training import read_checkpoint, train
+
+    common = {"batch_size": 8, "num_workers": 0, "progress": False, "overrides": FAST}
+    first = train(store, CONFIG, tmp_path, max_steps=6, **common)
+    assert first.global_step == 6 and first.start_step == 0
+    assert read_checkpoint(first.checkpoint).meta["ema"]["state"]["optimization_step"] == 6
+
+    second = train(store, CONFIG, tmp_path, max_steps=10, **common)
+    assert second.start_step == 6 and second.global_step == 10 and second.steps_this_run == 4
+    assert [s for s, _ in second.loss_history] == [7, 8, 9, 10]
+    meta = read_checkpoint(second.checkpoint).meta
+    assert meta["global_step"] == 10 and meta["ema"]["state"]["optimization_step"] == 10
+    assert json.loads((tmp_path / "train_summary.json").read_text())["global_step"] == 10
+
+    # Another model in the same folder is refused, naming the key.
+    with pytest.raises(ConfigError, match="model_config/fusion"):
+        train(
+            store,
+            CONFIG,
+            tmp_path,
+            max_steps=12,
+            batch_size=8,
+            num_workers=0,
+            progress=False,
+            overrides={**FAST, "model.fusion": "addition"},
+        )
+    with pytest.raises(FileExistsError):
+        train(store, CONFIG, tmp_path, max_steps=12, resume=False, **common)
+
+
+def test_resume_refuses_stores_whose_statistics_changed(store: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from geohat_data.config import ConfigError
+    from geohat_data.store.reader import open_store
+    from geohat_data.store.writer import EpisodeWriter
+    from geohat_data.synthetic import synthetic_episode
+    from geohat_data.training import train
+
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(store, copy)
+    common = {"batch_size": 8, "num_workers": 0, "progress": False, "overrides": FAST}
+    train(copy, CONFIG, tmp_path / "run", max_steps=2, **common)
+    embodiment = open_store(copy).embodiment
+    with EpisodeWriter(copy) as writer:  # an episode appended: the normalization moves
+        writer.append(synthetic_episode(embodiment, 20, seed=7))
+    with pytest.raises(ConfigError, match="normalizers: the stores' statistics differ"):
+        train(copy, CONFIG, tmp_path / "run", max_steps=4, **common)
+
+
+def test_rank_batch_sampler_splits_batches_between_ranks() -> None:
+    from geohat_data.training.datamodule import RankBatchSampler
+
+    per_rank = []
+    for rank in range(3):
+        sampler = RankBatchSampler(100, 8, rank=rank, world_size=3, shuffle=True, seed=5)
+        sampler.set_epoch(2)
+        batches = [idx for _, idx in sampler]
+        assert len(batches) == len(sampler) == 13 // 3
+        per_rank.append(np.concatenate(batches))
+    everything = np.concatenate(per_rank)
+    assert len(np.unique(everything)) == len(everything)  # no sample on two ranks
+    # The same order as the unsharded sampler of the same epoch, interleaved by rank.
+    from geohat_data.dataset import IndexBatchSampler
+
+    whole = IndexBatchSampler(100, 8, shuffle=True, seed=5, epoch=2)
+    first_batches = [idx for _, idx in whole][:3]
+    for rank in range(3):
+        np.testing.assert_array_equal(per_rank[rank][:8], first_batches[rank])
+
+
+def test_train_command(store: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from geohat_data.training.cli import train_cmd
+
+    out = tmp_path / "run"
+    args = [
+        "--dataset",
+        str(store),
+        "--config",
+        CONFIG,
+        "--out",
+        str(out),
+        "--max-steps",
+        "3",
+        "--batch-size",
+        "8",
+        "--num-workers",
+        "0",
+        "--no-progress",
+        "--set",
+        "training.optimizer.lr=0.003",
+        "--set",
+        "model.geometry.input=none",
+    ]
+    result = CliRunner().invoke(train_cmd, args)
+    assert result.exit_code == 0, result.output
+    assert "step 3" in result.output and (out / "checkpoints" / "last.ckpt").is_file()
+    from geohat_data.training import read_checkpoint
+
+    meta = read_checkpoint(out / "checkpoints" / "last.ckpt").meta
+    assert meta["model_config"]["geometry"]["input"] == "none"  # the ablation switch arrived
+
+    bad = CliRunner().invoke(
+        train_cmd,
+        ["--dataset", str(store), "--config", "no_such_config", "--out", str(tmp_path / "x")],
+    )
+    assert bad.exit_code == 2 and "no_such_config" in bad.output
