@@ -165,7 +165,7 @@ def run_policy_rollouts(
     returns None and all running episodes are done; returns the env steps taken."""
     import torch
 
-    from geohat_data.sources.sim.collector import _as_numpy_bool
+    from geohat_data.sources.sim.collector import _as_numpy_bool, reset_envs
 
     spec = cfg.spec
     num_envs = int(getattr(env.unwrapped, "num_envs", 1))
@@ -204,10 +204,7 @@ def run_policy_rollouts(
     def seeds_of(ids: list[int]) -> list[int]:
         return [int(jobs[i].seed) for i in ids]  # type: ignore[union-attr]
 
-    if num_envs == 1:
-        obs, _ = env.reset(seed=seeds_of(active)[0])
-    else:
-        obs, _ = env.reset(seed=[j.seed if j is not None else 0 for j in jobs])
+    obs = reset_envs(env, [j.seed if j is not None else None for j in jobs])
     start(active)
     steps = np.zeros(num_envs, dtype=np.int64)
     total = 0
@@ -260,23 +257,17 @@ def run_policy_rollouts(
             if jobs[i] is not None:
                 fresh.append(i)
         if fresh:
-            if num_envs == 1:
-                obs, _ = env.reset(seed=seeds_of(fresh)[0])
-            else:
-                obs, _ = env.reset(seed=seeds_of(fresh), options={"env_idx": torch.tensor(fresh)})
+            obs = reset_envs(env, seeds_of(fresh), fresh)
             start(fresh)
         active = still + fresh
     return total
 
 
 def _worker_main(cfg: _RolloutConfig, jobs: Any, results: Any) -> None:
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        import torch
+        from geohat_data.sources.sim.collector import limit_worker_threads, make_env
 
-        torch.set_num_threads(1)
-        from geohat_data.sources.sim.collector import make_env
+        limit_worker_threads()
         from geohat_data.training.checkpoint import load_policy
 
         policy = load_policy(cfg.checkpoint, device="cpu", use_ema=cfg.use_ema)

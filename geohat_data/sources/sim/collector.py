@@ -191,6 +191,30 @@ def _episode_judge(
     return judge
 
 
+def reset_envs(env: Any, seeds: list[int | None], env_ids: list[int] | None = None) -> Any:
+    """Reset a (batched) env and return the observation: `env_ids` (all envs when None), one
+    seed each. ManiSkill resets a batch subset through options["env_idx"]; a single env takes a
+    plain seed. Envs without a seed (no more work) get seed 0 and are ignored by the caller."""
+    import torch
+
+    if int(getattr(env.unwrapped, "num_envs", 1)) == 1:
+        obs, _ = env.reset(seed=seeds[0])
+    elif env_ids is None:
+        obs, _ = env.reset(seed=[s if s is not None else 0 for s in seeds])
+    else:
+        obs, _ = env.reset(seed=list(seeds), options={"env_idx": torch.tensor(env_ids)})
+    return obs
+
+
+def limit_worker_threads() -> None:
+    """One thread per worker process (torch, OpenMP, lavapipe): the workers fill the cores."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def run_rollouts(
     env: Any,
     expert: Any,
@@ -210,9 +234,7 @@ def run_rollouts(
     active = [i for i in range(num_envs) if seeds[i] is not None]
     if not active:
         return 0
-    obs, _ = env.reset(
-        seed=seeds[0] if num_envs == 1 else [s if s is not None else 0 for s in seeds]
-    )
+    obs = reset_envs(env, seeds)
     expert.reset(env, obs, np.array(active))
     recorder.observe(obs, active)
     steps = np.zeros(num_envs, dtype=np.int64)
@@ -271,12 +293,7 @@ def run_rollouts(
                 steps[i] = 0
                 clipped_count[i] = 0
             if fresh:
-                if num_envs == 1:
-                    obs, _ = env.reset(seed=seeds[0])
-                else:
-                    obs, _ = env.reset(
-                        seed=[seeds[i] for i in fresh], options={"env_idx": torch.tensor(fresh)}
-                    )
+                obs = reset_envs(env, [seeds[i] for i in fresh], fresh)
                 expert.reset(env, obs, np.array(fresh))
                 recorder.observe(obs, fresh)
             active = still + fresh
@@ -285,12 +302,8 @@ def run_rollouts(
 
 # ------------------------------------------------------------------------ worker processes
 def _worker_main(spec: RolloutSpec, tasks: Any, results: Any) -> None:
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        import torch
-
-        torch.set_num_threads(1)
+        limit_worker_threads()
         from geohat_data.sources.sim.experts import make_expert
 
         env = make_env(spec)
