@@ -6,8 +6,9 @@ with rosbags' writers (tests/helpers/bags.py). Printed, all measured in this run
   * baseline: a bare rosbags AnyReader pass over every message (no deserialization), the floor
     any rosbags-based converter pays;
   * decode + align (episodes in memory, no store), one core, in this process;
-  * end to end into a dataset through EpisodeWriter, one core (`workers=1`), all cores (the
-    default: the writer plus cores - 1 decoding workers) and the writer plus one worker per core;
+  * end to end into a dataset through EpisodeWriter, one core (`workers=1`; again with the
+    process pinned to one CPU, threads included), all cores (the default: the writer plus
+    cores - 1 decoding workers) and the writer plus one worker per core;
   * the EpisodeWriter share (the same episodes appended again, timed alone).
 Each figure is "x real time" (recorded s / wall s), a ratio against the baseline, and the CPU
 seconds used (this process and its workers): "x per core" = recorded s / CPU s is the one-core
@@ -129,6 +130,16 @@ def run_format(fmt: str, args: argparse.Namespace, tmp: Path) -> None:
         return go
 
     t_one, c_one, _ = best_of(args.repeat, end_to_end(1))
+    pinned = None
+    if hasattr(os, "sched_setaffinity"):
+        # The strict one-core figure: this process and every thread it starts (zarr's event
+        # loop, Blosc) on a single CPU.
+        allowed = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {min(allowed)})
+        try:
+            pinned = best_of(args.repeat, end_to_end(1))
+        finally:
+            os.sched_setaffinity(0, allowed)
     cores = os.cpu_count() or 1
     t_all, c_all, _ = best_of(args.repeat, end_to_end(args.workers))
     t_all2, c_all2, _ = best_of(args.repeat, end_to_end(cores))
@@ -145,6 +156,8 @@ def run_format(fmt: str, args: argparse.Namespace, tmp: Path) -> None:
     print(line("decode + align + PointMaps, 1 core", t_dec, c_dec))
     print(line("EpisodeWriter alone (same episodes)", t_write, c_write))
     print(line("end to end, 1 core (workers=1)", t_one, c_one))
+    if pinned is not None:
+        print(line("end to end, pinned to one CPU (workers=1)", pinned[0], pinned[1]))
     default = args.workers or max(1, cores - 1)
     print(line(f"end to end, all cores (writer + {default} worker(s))", t_all, c_all))
     print(line(f"end to end, writer + {cores} workers", t_all2, c_all2))

@@ -121,6 +121,115 @@ def test_bad_episodes_are_refused_without_writing(tmp_path: Path, emb: Embodimen
     assert validate_store(path).ok
 
 
+@pytest.mark.parametrize(
+    ("fault", "message"),
+    [
+        ("nan", "head/pointmap has non-finite values"),
+        ("z_negative", "head/pointmap has a valid point with z <= 0"),
+        ("too_far", r"head/pointmap reaches \|7\.000\|, beyond what the layout's quantized"),
+        ("too_close", "head/pointmap has a valid point closer than the storage step"),
+    ],
+)
+def test_bad_pointmaps_are_refused(tmp_path: Path, emb: Embodiment, fault: str, message: str):
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0])
+    ep = synthetic_episode(emb, 20, seed=1)
+    pm, valid = ep.cameras["head"].pointmap, ep.cameras["head"].pointmap_valid
+    t, v, u = 17, 3, 5  # past the accumulator's first block of pixels
+    valid[t, v, u] = True
+    pm[t, v, u] = {
+        "nan": (np.nan, 0.1, 0.2),
+        "z_negative": (0.1, 0.1, -0.2),
+        "too_far": (7.0, 0.1, 0.2),
+        "too_close": (0.0, 0.0, 5e-5),
+    }[fault]
+    with EpisodeWriter(path) as w:
+        with pytest.raises(ValueError, match=message):
+            w.append(ep)
+        assert w.num_episodes == 1
+    assert validate_store(path).ok
+
+
+def test_pointmap_accumulator_matches_direct_figures() -> None:
+    from geohat_data.store.stats import (
+        POINTMAP_HIST_BINS,
+        POINTMAP_HIST_RANGE,
+        pointmap_accumulator,
+    )
+
+    rng = np.random.default_rng(0)
+    pm = rng.uniform(-0.7, 0.7, (20, 64, 96, 3)).astype(np.float32)  # several blocks
+    pm[..., 2] = np.abs(pm[..., 2]) + 0.01
+    pm[0, 0, 0] = (-2.0, 2.0, 0.3)  # outside the histogram range: clipped into the end bins
+    valid = rng.random(pm.shape[:3]) > 0.2
+    pm[~valid] = 0
+    acc = pointmap_accumulator(pm, valid)
+    pts = pm[valid].astype(np.float64)
+    assert acc["count"] == len(pts) and acc["finite"] and not acc["invalid_nonzero"]
+    np.testing.assert_allclose(acc["moments"][:, 0], pts.sum(0), rtol=1e-9)
+    np.testing.assert_allclose(acc["moments"][:, 1], (pts**2).sum(0), rtol=1e-9)
+    np.testing.assert_array_equal(acc["moments"][:, 2], pts.min(0))
+    np.testing.assert_array_equal(acc["moments"][:, 3], pts.max(0))
+    lo, hi = POINTMAP_HIST_RANGE
+    for axis in range(3):
+        clipped = np.clip(pts[:, axis], lo, hi - 1e-9)
+        want, _ = np.histogram(clipped, bins=POINTMAP_HIST_BINS, range=(lo, hi))
+        # Bin edges are computed in float32 here and float64 by numpy: a point sitting on an
+        # edge may land one bin over.
+        assert acc["hist"][axis].sum() == len(pts)
+        assert np.abs(acc["hist"][axis] - want).sum() <= 2 * 1e-4 * len(pts)
+    pm[3, 1, 1] = (0.1, 0.0, 0.0)
+    valid[3, 1, 1] = False
+    pm[19, 2, 2, 0] = np.inf
+    valid[19, 2, 2] = True
+    bad = pointmap_accumulator(pm, valid)
+    assert bad["invalid_nonzero"] and not bad["finite"]
+
+
+def test_whole_chunk_path_writes_the_bytes_zarr_writes(
+    tmp_path: Path, emb: Embodiment, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The writer encodes chunk-aligned rows itself (store/chunks.py); a store written that
+    way must hold the same files, byte for byte, as one written through zarr alone."""
+    from geohat_data.store import chunks, writer
+
+    eps = [synthetic_episode(emb, n, seed=i) for i, n in enumerate([32, 32, 3, 50])]
+    eps[1].cameras["wrist"].pointmap[:] = 0  # a whole chunk of fill value: zarr stores none
+    eps[1].cameras["wrist"].pointmap_valid[:] = False
+    calls = []
+    real_write = chunks.ChunkEncoder.write
+
+    def counting(self, first_chunk, rows):
+        calls.append((self.array.path, first_chunk, len(rows)))
+        return real_write(self, first_chunk, rows)
+
+    def write_all(path: Path) -> None:
+        with EpisodeWriter(path, embodiment=emb, cameras=CAMERAS, task="t", source="s") as w:
+            for ep in eps:
+                w.append(ep)
+
+    monkeypatch.setattr(chunks.ChunkEncoder, "write", counting)
+    write_all(tmp_path / "fast.zarr")
+    assert any(p.endswith("head/pointmap") for p, _, _ in calls)
+    assert ("data/wrist/pointmap", 2, 32) in calls
+    monkeypatch.setattr(writer, "write_rows", lambda arr, enc, start, rows: arr.__setitem__(
+        slice(start, start + len(rows)), rows))
+    write_all(tmp_path / "zarr.zarr")
+
+    def chunk_files(root: Path) -> dict[str, bytes]:
+        return {
+            str(f.relative_to(root)): f.read_bytes()
+            for f in sorted(root.rglob("*"))
+            if f.is_file() and "/c/" in str(f.relative_to(root)).replace("\\", "/")
+        }
+
+    fast, slow = chunk_files(tmp_path / "fast.zarr"), chunk_files(tmp_path / "zarr.zarr")
+    assert sorted(fast) == sorted(slow)
+    assert "data/wrist/pointmap/c/2/0/0/0" not in fast and "data/head/pointmap/c/2/0/0/0" in fast
+    assert [k for k in fast if fast[k] != slow[k]] == []
+    assert validate_store(tmp_path / "fast.zarr").ok
+
+
 def test_interrupted_append_is_trimmed(tmp_path: Path, emb: Embodiment) -> None:
     """Replay the writer's steps 1-2 and half of 3 by hand, as a crash would leave them."""
     path = tmp_path / "s.zarr"

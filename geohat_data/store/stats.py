@@ -19,33 +19,63 @@ POINTMAP_HIST_RANGE = (-1.5, 1.5)
 POINTMAP_HIST_BINS = 1500
 
 
+_ACC_BLOCK_PIXELS = 1 << 17  # ~1.5 MB of float32 points: temporaries stay in cache
+
+
 def pointmap_accumulator(pointmap: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
     """Mergeable summary of one episode's valid points: count, moments (3, 4) = per axis
-    [sum, sum of squares, min, max], histogram (3, bins)."""
-    # (3, n): per-axis reductions over contiguous rows are several times faster than axis-0
-    # reductions of an (n, 3) array; np.compress gathers ~6x faster than boolean indexing.
+    [sum, sum of squares, min, max], histogram (3, bins). Two flags come with it for the
+    writer's checks in the same pass: `finite` (every valid point is finite; a block holding a
+    NaN or inf adds nothing to the histogram) and `invalid_nonzero` (some invalid pixel is not
+    all zero)."""
+    # Blocks of pixels, not the whole episode at once: whole-episode temporaries (tens of MB
+    # each) are fresh pages on every call and made this ~4x slower (bench/bench_bags.py).
+    # Per block, (3, n) rows: per-axis reductions over contiguous rows are several times faster
+    # than axis-0 reductions of an (n, 3) array; np.compress gathers ~6x faster than boolean
+    # indexing.
     flat = np.asarray(pointmap).reshape(-1, 3)
-    pts = np.ascontiguousarray(np.compress(np.asarray(valid).reshape(-1), flat, axis=0).T)
-    count = np.int64(pts.shape[1])
+    flat_valid = np.asarray(valid).reshape(-1)
     moments = np.zeros((3, 4), dtype=np.float64)
-    hist = np.zeros((3, POINTMAP_HIST_BINS), dtype=np.int64)
-    if count:
+    moments[:, 2] = np.inf
+    moments[:, 3] = -np.inf
+    hist = np.zeros(3 * POINTMAP_HIST_BINS, dtype=np.int64)
+    lo, hi = POINTMAP_HIST_RANGE
+    bins_per_unit = np.float32(POINTMAP_HIST_BINS / (hi - lo))
+    # One bincount over the three axes' bins laid end to end.
+    axis_offset = (np.arange(3, dtype=np.intp) * POINTMAP_HIST_BINS)[:, None]
+    count, finite, invalid_nonzero = 0, True, False
+    for s in range(0, flat.shape[0], _ACC_BLOCK_PIXELS):
+        block = slice(s, s + _ACC_BLOCK_PIXELS)
+        block_valid = flat_valid[block]
+        if not invalid_nonzero:
+            invalid_nonzero = bool(np.compress(~block_valid, flat[block], axis=0).any())
+        picked = np.compress(block_valid, flat[block], axis=0)
+        pts = np.ascontiguousarray(picked.T, dtype=np.float32)
+        if not pts.shape[1]:
+            continue
+        count += pts.shape[1]
         # Sums accumulate in float64 (an episode has millions of points); the rest stays float32.
-        moments[:, 0] = pts.sum(axis=1, dtype=np.float64)
-        moments[:, 1] = np.einsum("ij,ij->i", pts, pts, dtype=np.float64)
-        moments[:, 2] = pts.min(axis=1)
-        moments[:, 3] = pts.max(axis=1)
-        lo, hi = POINTMAP_HIST_RANGE
-        scaled = (pts - np.float32(lo)) * np.float32(POINTMAP_HIST_BINS / (hi - lo))
-        np.clip(scaled, 0, POINTMAP_HIST_BINS - 1, out=scaled)
-        # One bincount over the three axes' bins laid end to end.
-        idx = scaled.astype(np.int32)
-        idx += (np.arange(3, dtype=np.int32) * POINTMAP_HIST_BINS)[:, None]
-        hist[:] = np.bincount(idx.ravel(), minlength=3 * POINTMAP_HIST_BINS).reshape(3, -1)
-    else:
-        moments[:, 2] = np.inf
-        moments[:, 3] = -np.inf
-    return {"count": count, "moments": moments, "hist": hist}
+        moments[:, 0] += pts.sum(axis=1, dtype=np.float64)
+        moments[:, 1] += np.einsum("ij,ij->i", pts, pts, dtype=np.float64)
+        block_min, block_max = pts.min(axis=1), pts.max(axis=1)
+        np.minimum(moments[:, 2], block_min, out=moments[:, 2])
+        np.maximum(moments[:, 3], block_max, out=moments[:, 3])
+        if not (np.isfinite(block_min).all() and np.isfinite(block_max).all()):
+            finite = False  # NaN propagates through min/max; NaN bins would be garbage
+            continue
+        pts -= np.float32(lo)
+        pts *= bins_per_unit
+        np.clip(pts, 0, POINTMAP_HIST_BINS - 1, out=pts)
+        idx = pts.astype(np.intp)
+        idx += axis_offset
+        hist += np.bincount(idx.ravel(), minlength=3 * POINTMAP_HIST_BINS)
+    return {
+        "count": np.int64(count),
+        "moments": moments,
+        "hist": hist.reshape(3, -1),
+        "finite": finite,
+        "invalid_nonzero": invalid_nonzero,
+    }
 
 
 def _hist_quantiles(hist: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:

@@ -24,6 +24,7 @@ from geohat_data import __version__
 from geohat_data.config import validate_against
 from geohat_data.embodiment import Embodiment
 from geohat_data.episode import Episode
+from geohat_data.store.chunks import ChunkEncoder, write_rows
 from geohat_data.store.layout import (
     DEFAULT_LAYOUT,
     ArraySpec,
@@ -240,6 +241,7 @@ class EpisodeWriter:
         self.cameras = list(self.attrs["cameras"])
         self.layout = self.attrs["geohat_format"]["layout"]
         self._data = _all_arrays(self.root["data"])
+        self._encoders = {key: ChunkEncoder.for_array(arr) for key, arr in self._data.items()}
         self._ends_arr = self.root[EPISODE_ENDS]
         self._ends = np.asarray(self._ends_arr[:], dtype=np.int64)
         self._meta_arr = self.root[EPISODE_META]
@@ -273,35 +275,16 @@ class EpisodeWriter:
         n = self.num_episodes
         return [json.loads(str(s)) for s in self._meta_arr[:n]] if n else []
 
-    def _check(self, ep: Episode) -> None:
+    def _check(self, ep: Episode) -> dict[str, dict[str, Any]]:
+        """Validate an episode against the store; returns its per-camera PointMap accumulators,
+        whose single pass also gives the PointMap checks (flags, per-axis valid min / max)."""
         cams = self.attrs["cameras"]
         if set(ep.cameras) != set(cams):
             raise ValueError(
                 f"{self.path}: episode has cameras {sorted(ep.cameras)}, store has {sorted(cams)}"
             )
-        for cam, frames in ep.cameras.items():
-            ep_size = (cams[cam]["height"], cams[cam]["width"])
-            ep.check(image_size=ep_size)
-            pm, valid = frames.pointmap, frames.pointmap_valid
-            if np.any(pm[~valid] != 0):
-                t = int(np.argwhere(np.any(pm != 0, axis=-1) & ~valid)[0, 0])
-                raise ValueError(f"{cam}/pointmap is non-zero at an invalid pixel (step {t})")
-            if not np.all(np.isfinite(pm)):
-                raise ValueError(f"{cam}/pointmap has non-finite values")
-            if np.any(pm[..., 2][valid] <= 0):
-                raise ValueError(f"{cam}/pointmap has a valid point with z <= 0")
-            if self._pointmap_quant is not None and pm.size:
-                step, limit = self._pointmap_quant
-                if np.abs(pm).max() > limit:
-                    raise ValueError(
-                        f"{cam}/pointmap reaches |{np.abs(pm).max():.3f}|, beyond what the layout's "
-                        f"quantized storage holds ({limit:.3f}); is the scale applied?"
-                    )
-                # A valid point must not round to the all-zero "invalid" value.
-                if np.any(pm[..., 2][valid] < step / 2):
-                    raise ValueError(
-                        f"{cam}/pointmap has a valid point closer than the storage step {step:g}"
-                    )
+        for cam in ep.cameras:
+            ep.check(image_size=(cams[cam]["height"], cams[cam]["width"]))
         if ep.state.shape[1] != self.embodiment.state_dim:
             raise ValueError(
                 f"state has {ep.state.shape[1]} dims, embodiment '{self.embodiment.name}' has {self.embodiment.state_dim}"
@@ -310,10 +293,40 @@ class EpisodeWriter:
             raise ValueError(
                 f"action has {ep.action.shape[1]} dims, embodiment '{self.embodiment.name}' has {self.embodiment.action_dim}"
             )
+        accs = {}
+        for cam, frames in ep.cameras.items():
+            pm, valid = frames.pointmap, frames.pointmap_valid
+            acc = pointmap_accumulator(pm, valid)
+            if acc["invalid_nonzero"]:
+                t = int(np.argwhere(np.any(pm != 0, axis=-1) & ~valid)[0, 0])
+                raise ValueError(f"{cam}/pointmap is non-zero at an invalid pixel (step {t})")
+            if not acc["finite"]:  # invalid pixels are all zero (checked above)
+                raise ValueError(f"{cam}/pointmap has non-finite values")
+            if not acc["count"]:
+                accs[cam] = acc
+                continue
+            valid_min, valid_max = acc["moments"][:, 2], acc["moments"][:, 3]
+            if valid_min[2] <= 0:
+                raise ValueError(f"{cam}/pointmap has a valid point with z <= 0")
+            if self._pointmap_quant is not None:
+                step, limit = self._pointmap_quant
+                reach = float(max(-valid_min.min(), valid_max.max(), 0.0))
+                if reach > limit:
+                    raise ValueError(
+                        f"{cam}/pointmap reaches |{reach:.3f}|, beyond what the layout's "
+                        f"quantized storage holds ({limit:.3f}); is the scale applied?"
+                    )
+                # A valid point must not round to the all-zero "invalid" value.
+                if valid_min[2] < step / 2:
+                    raise ValueError(
+                        f"{cam}/pointmap has a valid point closer than the storage step {step:g}"
+                    )
+            accs[cam] = acc
+        return accs
 
     def append(self, episode: Episode) -> int:
         """Write one whole episode and commit it; returns its index."""
-        self._check(episode)
+        accs = self._check(episode)
         start, length = self.num_steps, episode.length
         stop = start + length
         columns: dict[str, np.ndarray] = {
@@ -330,16 +343,13 @@ class EpisodeWriter:
             if key not in columns:
                 raise ValueError(f"{self.path}: episode does not provide data/{key}")
             arr.resize((stop, *arr.shape[1:]))
-            arr[start:stop] = columns[key]
+            write_rows(arr, self._encoders[key], start, columns[key])
         # 2. per-episode metadata
         index = self.num_episodes
         meta = {**episode.meta, "index": index, "length": length, "start": start}
         self._meta_arr.resize((index + 1,))
         self._meta_arr[index] = json.dumps(meta, default=_json_default)
-        accs = {}
-        for cam, frames in episode.cameras.items():
-            acc = pointmap_accumulator(frames.pointmap, frames.pointmap_valid)
-            accs[cam] = acc
+        for cam, acc in accs.items():
             for name in ("count", "moments", "hist"):
                 target = self.root[f"{POINTMAP_ACC}/{cam}/{name}"]
                 target.resize((index + 1, *target.shape[1:]))

@@ -36,6 +36,7 @@ from geohat_data.sources.bags.decode import (
     header_stamp_ns,
     stamp_from_raw,
 )
+from geohat_data.sources.bags.lowdim import parse_lowdim
 from geohat_data.sources.bags.reader import (
     BagError,
     Recording,
@@ -438,7 +439,9 @@ class _RecordingConverter:
                             msg = self._deserialize(raw, topic, roles[role][1])
                             infos[target].append((bag_ns, camera_info(msg, topic)))
                     else:
-                        msg = self._deserialize(raw, topic, target.msgtype)
+                        msg = parse_lowdim(raw, target.msgtype, ros1)
+                        if msg is None:  # another type, or malformed: rosbags says what is wrong
+                            msg = self._deserialize(raw, topic, target.msgtype)
                         self._lowdim_message(target, role, msg, bag_ns, extract[role])
             check_counts(self.rec, {t: table[t][1] for t in by_topic}, counts)
             self._finish_images(images)

@@ -11,7 +11,11 @@ one is involved, the topic.
 from __future__ import annotations
 
 import hashlib
+import heapq
+import mmap
+import os
 import re
+import struct
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
@@ -226,13 +230,21 @@ def resolve_topic(available: dict[str, Any], candidates: str | Sequence[str] | N
 
 def iter_raw(
     reader: Any, recording: Recording, topics: Sequence[str]
-) -> Iterator[tuple[str, int, bytes]]:
+) -> Iterator[tuple[str, int, bytes | memoryview]]:
     """(topic, bag time ns, raw bytes) of the given topics in bag-time order; a read failure
-    (truncated chunk, corrupt database) becomes a BagError naming the file and the last topic."""
+    (truncated chunk, corrupt database) becomes a BagError naming the file and the last topic.
+
+    ROS1 bags are read through a memory map (`_ros1_messages`): the raw data of a message in an
+    uncompressed chunk is a memoryview of the page cache, so the ~2/3 of image frames the grid
+    never uses are never copied. ROS2 storages (and anything else) go through rosbags."""
     conns = [c for c in reader.connections if c.topic in set(topics)]
     last_topic: str | None = None
     try:
-        for conn, bag_ns, raw in reader.messages(connections=conns):
+        if is_ros1(reader) and conns and all(_ros1_part(c) is not None for c in conns):
+            messages = _ros1_messages(conns)
+        else:
+            messages = reader.messages(connections=conns)
+        for conn, bag_ns, raw in messages:
             last_topic = conn.topic
             yield conn.topic, int(bag_ns), raw
     except BagError:
@@ -243,6 +255,102 @@ def iter_raw(
             recording.path,
             f"reading failed{where} ({_describe(exc)}); the bag is truncated or corrupt",
         ) from exc
+
+
+# ROS1 record layout (rosbag format 2.0): u32 header length, header fields (u32 length +
+# b"name=value"), u32 data length, data. Ops: 0x02 message data, 0x07 connection.
+_OP_MSGDATA = 0x02
+_OP_CONNECTION = 0x07
+_U32 = struct.Struct("<I")
+try:
+    from rosbags.rosbag1.reader import decompressors as _ros1_decompressors
+
+    _ROS1_NO_COMPRESSION = _ros1_decompressors.get("none")
+except ImportError:  # another rosbags layout: every chunk goes through its decompressor
+    _ROS1_NO_COMPRESSION = None
+
+
+def _ros1_part(conn: Any) -> Any:
+    """The rosbags ROS1 reader owning a connection, if it has the fields the fast path uses."""
+    part = getattr(conn, "owner", None)
+    if all(hasattr(part, a) for a in ("path", "chunks", "indexes", "connections")):
+        return part
+    return None
+
+
+def _record_op(header: memoryview) -> int:
+    pos, end = 0, len(header)
+    while pos + 4 <= end:
+        (size,) = _U32.unpack_from(header, pos)
+        pos += 4
+        field = header[pos : pos + size]
+        if size >= 4 and field[:3] == b"op=":
+            return field[3]
+        pos += size
+    raise ValueError("a record header has no op field")
+
+
+def _ros1_messages(conns: list[Any]) -> Iterator[tuple[Any, int, memoryview]]:
+    """Messages of `conns` over every part of a (split) ROS1 bag in time order, as AnyReader
+    merges its parts' readers."""
+    parts: dict[int, tuple[Any, list[Any]]] = {}
+    for conn in conns:
+        part = _ros1_part(conn)
+        parts.setdefault(id(part), (part, []))[1].append(conn)
+    streams = [_ros1_part_messages(part, cs) for part, cs in parts.values()]
+    if len(streams) == 1:
+        return streams[0]
+    return heapq.merge(*streams, key=lambda item: item[1])
+
+
+def _ros1_part_messages(part: Any, conns: list[Any]) -> Iterator[tuple[Any, int, memoryview]]:
+    """One ROS1 file's messages of `conns` in time order, as rosbags' Reader.messages yields
+    them (same index, same tie order), with zero-copy data for uncompressed chunks."""
+    with open(part.path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else None
+    if mapped is None:
+        return
+    view = memoryview(mapped)
+    try:
+        chunk_at, chunk = -1, view[:0]
+        # (time, k) keys: ties keep the order of `conns`, as heapq.merge of the index lists does.
+        index = heapq.merge(
+            *(
+                [(e.time, k, e.chunk_pos, e.offset) for e in part.indexes[c.id]]
+                for k, c in enumerate(conns)
+            )
+        )
+        for time_ns, k, chunk_pos, offset in index:
+            if chunk_pos != chunk_at:
+                info = part.chunks[chunk_pos]
+                stored = view[info.datapos : info.datapos + info.datasize]
+                if len(stored) != info.datasize:
+                    raise ValueError(f"chunk at byte {info.datapos} is cut short")
+                if info.decompressor is _ROS1_NO_COMPRESSION:
+                    chunk = stored
+                else:
+                    chunk = memoryview(info.decompressor(bytes(stored)))
+                chunk_at = chunk_pos
+            pos = offset
+            while True:
+                (hlen,) = _U32.unpack_from(chunk, pos)
+                op = _record_op(chunk[pos + 4 : pos + 4 + hlen])
+                pos += 4 + hlen
+                (dlen,) = _U32.unpack_from(chunk, pos)
+                pos += 4
+                if op != _OP_CONNECTION:
+                    break
+                pos += dlen
+            if op != _OP_MSGDATA:
+                raise ValueError(f"expected message data at offset {offset} of a chunk")
+            if pos + dlen > len(chunk):
+                raise ValueError("a message runs past the end of its chunk")
+            yield conns[k], time_ns, chunk[pos : pos + dlen]
+    finally:
+        del chunk, view
+        with suppress(BufferError):  # views still held elsewhere: the GC unmaps it later
+            mapped.close()
 
 
 def check_counts(recording: Recording, expected: dict[str, int], read: dict[str, int]) -> None:
