@@ -186,41 +186,57 @@ def test_pointmap_accumulator_matches_direct_figures() -> None:
     assert bad["invalid_nonzero"] and not bad["finite"]
 
 
-def test_whole_chunk_path_writes_the_bytes_zarr_writes(
+def test_chunk_encoder_writes_the_bytes_zarr_writes(
     tmp_path: Path, emb: Embodiment, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The writer encodes chunk-aligned rows itself (store/chunks.py); a store written that
-    way must hold the same files, byte for byte, as one written through zarr alone."""
+    """The writer encodes chunks itself (store/chunks.py); a store written that way must hold
+    the same files, byte for byte, as one written through zarr alone: whole chunks, chunks
+    shared by two episodes (from the remembered tail, and read back after reopening), edge
+    chunks, an all-fill chunk (zarr stores none) and a failed append in between."""
     from geohat_data.store import chunks, writer
 
-    eps = [synthetic_episode(emb, n, seed=i) for i, n in enumerate([32, 32, 3, 50])]
-    eps[1].cameras["wrist"].pointmap[:] = 0  # a whole chunk of fill value: zarr stores none
+    eps = [synthetic_episode(emb, n, seed=i) for i, n in enumerate([32, 32, 3, 50, 21])]
+    eps[1].cameras["wrist"].pointmap[:] = 0
     eps[1].cameras["wrist"].pointmap_valid[:] = False
-    calls = []
-    real_write = chunks.ChunkEncoder.write
+    broken = synthetic_episode(emb, 40, seed=9)
+    stored = []
+    real_store = chunks.ChunkEncoder._store_chunks
 
-    def counting(self, first_chunk, rows):
-        calls.append((self.array.path, first_chunk, len(rows)))
-        return real_write(self, first_chunk, rows)
+    def counting(self, first_chunk, rows, n_chunks):
+        stored.append((self.array.path, first_chunk, n_chunks))
+        if self.array.path.endswith("wrist/rgb") and len(rows) == 40 + 3:
+            raise OSError("disk full")  # fails midway through the arrays of `broken`
+        return real_store(self, first_chunk, rows, n_chunks)
 
     def write_all(path: Path) -> None:
-        with EpisodeWriter(path, embodiment=emb, cameras=CAMERAS, task="t", source="s") as w:
-            for ep in eps:
+        kw = {"embodiment": emb, "cameras": CAMERAS, "task": "t", "source": "s"}
+        with EpisodeWriter(path, **kw) as w:
+            for ep in eps[:3]:
                 w.append(ep)
+            if stored:
+                with pytest.raises(OSError, match="disk full"):
+                    w.append(broken)
+            w.append(eps[3])
+        with EpisodeWriter(path) as w:  # reopened: the shared chunk is read back
+            w.append(eps[4])
 
-    monkeypatch.setattr(chunks.ChunkEncoder, "write", counting)
+    monkeypatch.setattr(chunks.ChunkEncoder, "_store_chunks", counting)
     write_all(tmp_path / "fast.zarr")
-    assert any(p.endswith("head/pointmap") for p, _, _ in calls)
-    assert ("data/wrist/pointmap", 2, 32) in calls
-    monkeypatch.setattr(writer, "write_rows", lambda arr, enc, start, rows: arr.__setitem__(
-        slice(start, start + len(rows)), rows))
+    assert ("data/wrist/pointmap", 2, 2) in stored
+    monkeypatch.setattr(
+        writer,
+        "write_rows",
+        lambda arr, enc, start, rows: arr.__setitem__(slice(start, start + len(rows)), rows),
+    )
+    stored.clear()
     write_all(tmp_path / "zarr.zarr")
+    assert stored == []
 
     def chunk_files(root: Path) -> dict[str, bytes]:
         return {
-            str(f.relative_to(root)): f.read_bytes()
+            f.relative_to(root).as_posix(): f.read_bytes()
             for f in sorted(root.rglob("*"))
-            if f.is_file() and "/c/" in str(f.relative_to(root)).replace("\\", "/")
+            if f.is_file() and "/c/" in f.relative_to(root).as_posix()
         }
 
     fast, slow = chunk_files(tmp_path / "fast.zarr"), chunk_files(tmp_path / "zarr.zarr")
@@ -228,6 +244,8 @@ def test_whole_chunk_path_writes_the_bytes_zarr_writes(
     assert "data/wrist/pointmap/c/2/0/0/0" not in fast and "data/head/pointmap/c/2/0/0/0" in fast
     assert [k for k in fast if fast[k] != slow[k]] == []
     assert validate_store(tmp_path / "fast.zarr").ok
+    got = open_store(tmp_path / "fast.zarr").load_episode(3)
+    np.testing.assert_array_equal(got.cameras["wrist"].rgb, eps[3].cameras["wrist"].rgb)
 
 
 def test_interrupted_append_is_trimmed(tmp_path: Path, emb: Embodiment) -> None:

@@ -1,12 +1,13 @@
-"""Whole chunks of a zarr array encoded in the calling thread with the array's own codec objects
-and stored through its store: the EpisodeWriter's path for the chunk-aligned rows of an episode.
+"""Chunks of a zarr array encoded in the calling thread with the array's own codec objects and
+stored through its store: how the EpisodeWriter writes an episode's rows.
 
 zarr-python runs every codec of every chunk through `asyncio.to_thread` and a concurrent map;
 for the writer's few-MB chunks that machinery costs about as much CPU as the encoding itself
 (bench/bench_bags.py: PointMap chunks 0.11 s vs 0.065 s of CPU per camera-episode). The bytes
 are the ones zarr writes (the same codec objects are called the same way, tested by comparing
-stores file by file), and each chunk is one atomic store write, as with zarr. Partial chunks
-(episode boundaries) and any codec chain not listed here go through zarr.
+stores file by file), and each chunk is one atomic store write, as with zarr. A chunk shared
+with the previous episode is completed from the rows kept in memory, so nothing is decoded
+again; any codec chain not listed here goes through zarr.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ class ChunkEncoder:
         self.codecs = codecs
         self.chunk_steps = int(array.chunks[0])
         self._prototype = default_buffer_prototype()
+        # The rows of the last, partial chunk this encoder stored, and where that chunk starts.
+        self._tail: np.ndarray | None = None
+        self._tail_start: int | None = None
 
     @classmethod
     def for_array(cls, array: zarr.Array) -> ChunkEncoder | None:
@@ -77,20 +81,49 @@ class ChunkEncoder:
                 x = out if isinstance(out, np.ndarray) else np.frombuffer(out, np.uint8)
         return x.tobytes()
 
-    def write(self, first_chunk: int, rows: np.ndarray) -> None:
-        """Store the whole chunks first_chunk, first_chunk + 1, ... holding `rows` (a whole
-        number of chunks), each one atomic write. The array's shape must already cover them."""
+    def write_rows(self, start: int, rows: np.ndarray) -> None:
+        """array[start:start + len(rows)] = rows, every touched chunk encoded here.
+
+        The array's shape must already end at start + len(rows). A chunk the rows only begin
+        needs the rows before `start` in it: the tail this encoder wrote last (kept in memory),
+        else read back through zarr (the first append after opening a store). The last,
+        partial chunk is padded with the fill value, as zarr stores an edge chunk.
+        """
         c = self.chunk_steps
-        if rows.shape[0] % c:
-            raise ValueError(f"{rows.shape[0]} rows are not a whole number of {c}-step chunks")
+        base = (start // c) * c
+        if base < start:
+            rows = np.concatenate([self._rows_before(base, start), rows])
+        n_chunks = -(-rows.shape[0] // c)
+        self._tail_start, self._tail = None, None  # a failure below leaves nothing trusted
+        self._store_chunks(base // c, rows, n_chunks)
+        kept = rows.shape[0] - (n_chunks - 1) * c
+        if kept < c:
+            self._tail_start = base + (n_chunks - 1) * c
+            self._tail = np.array(rows[-kept:])
+
+    def forget(self) -> None:
+        """Drop the remembered tail (after a failed append its chunk may hold other rows)."""
+        self._tail_start, self._tail = None, None
+
+    def _rows_before(self, base: int, start: int) -> np.ndarray:
+        if self._tail is not None and self._tail_start == base and len(self._tail) == start - base:
+            return self._tail
+        return np.asarray(self.array[base:start])
+
+    def _store_chunks(self, first_chunk: int, rows: np.ndarray, n_chunks: int) -> None:
+        c = self.chunk_steps
         n_axes = len(self.array.shape)
         prefix = self.array.path
         fill = self.array.metadata.fill_value
         writes: dict[str, Any] = {}
-        for k in range(rows.shape[0] // c):
+        for k in range(n_chunks):
             key = self.array.metadata.encode_chunk_key((first_chunk + k,) + (0,) * (n_axes - 1))
             key = f"{prefix}/{key}" if prefix else key
             chunk = rows[k * c : (k + 1) * c]
+            if chunk.shape[0] < c:
+                padded = np.full((c, *chunk.shape[1:]), fill, dtype=self.array.dtype)
+                padded[: chunk.shape[0]] = chunk
+                chunk = padded
             # zarr (write_empty_chunks false, its default) stores no chunk that is all fill value
             # and removes one that was there.
             if (not chunk.any()) if not fill else bool(np.all(chunk == fill)):
@@ -109,20 +142,9 @@ async def _store_all(store: Any, writes: dict[str, Any]) -> None:
 
 
 def write_rows(array: zarr.Array, encoder: ChunkEncoder | None, start: int, rows: np.ndarray):
-    """array[start:start + len(rows)] = rows, whole chunks through `encoder` (if any), the
-    partial chunks at either end through zarr."""
-    stop = start + rows.shape[0]
+    """array[start:start + len(rows)] = rows: through `encoder` if the array has one, else
+    through zarr."""
     if encoder is None:
-        array[start:stop] = rows
-        return
-    c = encoder.chunk_steps
-    first_full = -(-start // c) * c
-    last_full = (stop // c) * c
-    if last_full <= first_full:
-        array[start:stop] = rows
-        return
-    if start < first_full:
-        array[start:first_full] = rows[: first_full - start]
-    encoder.write(first_full // c, rows[first_full - start : last_full - start])
-    if last_full < stop:
-        array[last_full:stop] = rows[last_full - start :]
+        array[start : start + rows.shape[0]] = rows
+    else:
+        encoder.write_rows(start, rows)

@@ -339,11 +339,19 @@ class EpisodeWriter:
             columns[f"{cam}/pointmap_valid"] = frames.pointmap_valid
             columns[f"{cam}/intrinsic_cv"] = frames.per_step_intrinsics()
         # 1. data
-        for key, arr in self._data.items():
-            if key not in columns:
-                raise ValueError(f"{self.path}: episode does not provide data/{key}")
-            arr.resize((stop, *arr.shape[1:]))
-            write_rows(arr, self._encoders[key], start, columns[key])
+        missing = [key for key in self._data if key not in columns]
+        if missing:
+            raise ValueError(f"{self.path}: episode does not provide data/{missing[0]}")
+        try:
+            for key, arr in self._data.items():
+                arr.resize((stop, *arr.shape[1:]))
+                write_rows(arr, self._encoders[key], start, columns[key])
+        except BaseException:
+            # Chunks past the committed end may now hold this episode's rows.
+            for enc in self._encoders.values():
+                if enc is not None:
+                    enc.forget()
+            raise
         # 2. per-episode metadata
         index = self.num_episodes
         meta = {**episode.meta, "index": index, "length": length, "start": start}
