@@ -234,14 +234,22 @@ def iter_raw(
     """(topic, bag time ns, raw bytes) of the given topics in bag-time order; a read failure
     (truncated chunk, corrupt database) becomes a BagError naming the file and the last topic.
 
-    ROS1 bags are read through a memory map (`_ros1_messages`): the raw data of a message in an
-    uncompressed chunk is a memoryview of the page cache, so the ~2/3 of image frames the grid
-    never uses are never copied. ROS2 storages (and anything else) go through rosbags."""
+    Two readers replace rosbags' where they can, for speed (bench/bench_bags.py), yielding the
+    same messages in the same order: ROS1 bags through a memory map (`_ros1_messages`: the raw
+    data of a message in an uncompressed chunk is a memoryview of the page cache, so the ~2/3
+    of image frames the grid never uses are never copied), ROS2 sqlite3 storages with one query
+    per file over a memory-mapped database (`_sqlite_messages`), and MCAP files whose chunks are
+    all uncompressed through a memory map as well (`_mcap_messages`). Compressed MCAP chunks,
+    message-compressed ROS2 bags and anything else go through rosbags."""
     conns = [c for c in reader.connections if c.topic in set(topics)]
     last_topic: str | None = None
     try:
         if is_ros1(reader) and conns and all(_ros1_part(c) is not None for c in conns):
             messages = _ros1_messages(conns)
+        elif conns and (plan := _ros2_plan(conns, "sqlite3")) is not None:
+            messages = _sqlite_messages(plan)
+        elif conns and (plan := _ros2_plan(conns, "mcap")) is not None:
+            messages = _mcap_messages(plan)
         else:
             messages = reader.messages(connections=conns)
         for conn, bag_ns, raw in messages:
@@ -255,6 +263,133 @@ def iter_raw(
             recording.path,
             f"reading failed{where} ({_describe(exc)}); the bag is truncated or corrupt",
         ) from exc
+
+
+def _ros2_plan(conns: list[Any], storage_kind: str) -> list[tuple[Any, dict[int, Any]]] | None:
+    """(storage, {storage connection id: connection}) in storage order, when every connection
+    lives in `storage_kind` storage ("sqlite3" or "mcap") the fast readers handle, as rosbags'
+    DirectoryReader / storage readers hold it; else None (rosbags reads)."""
+    try:
+        if storage_kind == "sqlite3":
+            from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader as StorageReader
+        else:
+            from rosbags.rosbag2.storage_mcap import McapReader as StorageReader
+    except ImportError:
+        return None
+    owners: dict[int, tuple[Any, list[Any]]] = {}
+    for conn in conns:
+        owner = getattr(conn, "owner", None)
+        owners.setdefault(id(owner), (owner, []))[1].append(conn)
+    plan: list[tuple[Any, dict[int, Any]]] = []
+    for owner, cs in owners.values():
+        meta = getattr(owner, "metadata", None)
+        if getattr(meta, "compression_mode", None) == "message":
+            return None
+        storages = getattr(owner, "storages", None)
+        storages = [owner] if storages is None else storages
+        for storage in storages:
+            if not isinstance(storage, StorageReader) or not isinstance(storage.path, Path):
+                return None
+            if storage_kind == "mcap" and (
+                not storage.chunks or any(c.compression for c in storage.chunks)
+            ):
+                return None  # unindexed, or compressed chunks: rosbags decompresses
+            # DirectoryReader's rule: a storage topic belongs to the first connection of the same
+            # topic, type, serialization and QoS profiles (and type hash, where both have one).
+            ids = {}
+            for x in storage.connections:
+                match = next((c for c in cs if _same_topic(c, x)), None)
+                if match is not None:
+                    ids[x.id] = match
+            if ids:
+                plan.append((storage, ids))
+    return plan
+
+
+def _same_topic(conn: Any, stored: Any) -> bool:
+    return (
+        conn.topic == stored.topic
+        and conn.msgtype == stored.msgtype
+        and conn.ext == stored.ext
+        and (not stored.digest or not conn.digest or conn.digest == stored.digest)
+    )
+
+
+_SQLITE_MMAP_BYTES = 1 << 40  # map the whole file: about half the time of sqlite's page reads
+
+
+def _sqlite_messages(plan: list[tuple[Any, dict[int, Any]]]) -> Iterator[tuple[Any, int, bytes]]:
+    import sqlite3
+
+    for storage, ids in plan:
+        con = sqlite3.connect(f"file:{storage.path}?immutable=1", uri=True)
+        try:
+            con.execute(f"PRAGMA mmap_size={_SQLITE_MMAP_BYTES}")
+            marks = ",".join("?" * len(ids))
+            rows = con.execute(
+                "SELECT topic_id, timestamp, data FROM messages "
+                f"WHERE topic_id IN ({marks}) ORDER BY timestamp",
+                tuple(ids),
+            )
+            for topic_id, timestamp, data in rows:
+                yield ids[topic_id], timestamp, data
+        finally:
+            con.close()
+
+
+_MCAP_MESSAGE = 0x05
+_MCAP_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_U64 = struct.Struct("<Q")
+
+
+def _mcap_messages(plan: list[tuple[Any, dict[int, Any]]]) -> Iterator[tuple[Any, int, memoryview]]:
+    """Messages of uncompressed, indexed MCAP files in rosbags' order: chunks merged by
+    (log time, chunk offset), each chunk's messages sorted stably by log time."""
+    for storage, ids in plan:
+        with open(storage.path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else None
+        if mapped is None:
+            continue
+        view = memoryview(mapped)
+        try:
+            chunks = [
+                _mcap_chunk(view, info, ids)
+                for info in storage.chunks
+                if any(info.channel_count.get(cid, 0) for cid in ids)
+            ]
+            for item in heapq.merge(*chunks, key=lambda m: (m[0], m[1])):
+                yield item[2], item[0], item[3]
+        finally:
+            del view
+            with suppress(BufferError):
+                mapped.close()
+
+
+def _mcap_chunk(view: memoryview, info: Any, ids: dict[int, Any]) -> list[tuple]:
+    # Chunk record: opcode (1) + length (8), then start, end, uncompressed size (8 each),
+    # crc (4), compression string (4 + n), compressed size (8), records.
+    start = info.chunk_start_offset + 9 + 40 + len(info.compression)
+    records = view[start : start + info.compressed_size]
+    if len(records) != info.compressed_size:
+        raise ValueError(f"chunk at byte {info.chunk_start_offset} is cut short")
+    out = []
+    pos, end = 0, len(records)
+    while pos < end:
+        op = records[pos]
+        (length,) = _U64.unpack_from(records, pos + 1)
+        body = pos + 9
+        pos = body + length
+        if pos > end:
+            raise ValueError(f"a record runs past the end of the chunk at {info.chunk_start_offset}")
+        if op != _MCAP_MESSAGE:
+            continue
+        channel, _, log_time, _ = _MCAP_MESSAGE_HEAD.unpack_from(records, body)
+        conn = ids.get(channel)
+        if conn is not None:
+            out.append((log_time, info.chunk_start_offset, conn, records[body + 22 : pos]))
+    out.sort(key=lambda m: m[0])
+    return out
 
 
 # ROS1 record layout (rosbag format 2.0): u32 header length, header fields (u32 length +
