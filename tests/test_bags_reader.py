@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from geohat_data.sources.bags import reader as bag_reader
-from geohat_data.sources.bags.reader import find_recordings, iter_raw, open_reader
+from geohat_data.sources.bags.reader import LazyBlob, find_recordings, iter_raw, open_reader
 from tests.helpers.bags import write_bag
 
 CASES = [
@@ -54,12 +54,20 @@ def test_raw_messages_equal_rosbags(
         )
     with open_reader(rec) as reader:
         topics = sorted(reader.topics)
-        got = [(t, ns, bytes(raw)) for t, ns, raw in iter_raw(reader, rec, topics)]
+        images = [t for t in topics if "image" in t]
+        raws = list(iter_raw(reader, rec, topics, lazy=images))
+        lazy = [raw for _, _, raw in raws if isinstance(raw, LazyBlob)]
+        # Lazy messages keep their header bytes at hand and load whole, even after the query.
+        got = [
+            (t, ns, raw.load() if isinstance(raw, LazyBlob) else bytes(raw)) for t, ns, raw in raws
+        ]
+        assert all(blob.head == blob.load()[: len(blob.head)] for blob in lazy)
         want = [
             (c.topic, ns, bytes(raw))
             for c, ns, raw in reader.messages(connections=list(reader.connections))
         ]
     assert used == ([fast] if fast else [])
+    assert bool(lazy) == (fast == "_sqlite_messages")
     assert len(got) == len(want) > 100
     assert got == want
 

@@ -248,6 +248,36 @@ def test_chunk_encoder_writes_the_bytes_zarr_writes(
     np.testing.assert_array_equal(got.cameras["wrist"].rgb, eps[3].cameras["wrist"].rgb)
 
 
+def test_chunk_encoder_through_another_store() -> None:
+    """Stores other than LocalStore get the chunks through the store API (same bytes)."""
+    from zarr.storage import MemoryStore
+
+    from geohat_data.store.chunks import ChunkEncoder, write_rows
+
+    rows = np.random.default_rng(0).integers(0, 255, (37, 4, 5, 3), dtype=np.uint8)
+    stores = []
+    for use_encoder in (True, False):
+        store = MemoryStore()
+        arr = zarr.create_array(
+            store,
+            shape=(37, 4, 5, 3),
+            chunks=(8, 4, 5, 3),
+            dtype="uint8",
+            fill_value=0,
+            compressors=[zarr.codecs.BloscCodec(cname="zstd", clevel=3)],
+        )
+        enc = ChunkEncoder.for_array(arr) if use_encoder else None
+        assert (enc is not None) == use_encoder
+        write_rows(arr, enc, 0, rows[:20])
+        write_rows(arr, enc, 20, rows[20:])
+        np.testing.assert_array_equal(arr[:], rows)
+        stores.append(store)
+    chunk_keys = sorted(k for k in stores[1]._store_dict if k.startswith("c/"))
+    assert chunk_keys == sorted(k for k in stores[0]._store_dict if k.startswith("c/"))
+    for k in chunk_keys:
+        assert stores[0]._store_dict[k].to_bytes() == stores[1]._store_dict[k].to_bytes(), k
+
+
 def test_interrupted_append_is_trimmed(tmp_path: Path, emb: Embodiment) -> None:
     """Replay the writer's steps 1-2 and half of 3 by hand, as a crash would leave them."""
     path = tmp_path / "s.zarr"

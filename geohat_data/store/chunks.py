@@ -3,15 +3,19 @@ stored through its store: how the EpisodeWriter writes an episode's rows.
 
 zarr-python runs every codec of every chunk through `asyncio.to_thread` and a concurrent map;
 for the writer's few-MB chunks that machinery costs about as much CPU as the encoding itself
-(bench/bench_bags.py: PointMap chunks 0.11 s vs 0.065 s of CPU per camera-episode). The bytes
+(bench/bench_bags.py: PointMap chunks 0.11 s vs 0.065 s of CPU per camera-episode), and each
+store write another hop to its event-loop thread (~3x the time of the write itself). The bytes
 are the ones zarr writes (the same codec objects are called the same way, tested by comparing
-stores file by file), and each chunk is one atomic store write, as with zarr. A chunk shared
+stores file by file), and each chunk is one atomic write, as LocalStore makes it. A chunk shared
 with the previous episode is completed from the rows kept in memory, so nothing is decoded
 again; any codec chain not listed here goes through zarr.
 """
 
 from __future__ import annotations
 
+import os
+import uuid
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +24,7 @@ from zarr.abc.codec import ArrayArrayCodec, BytesBytesCodec
 from zarr.codecs import BloscCodec, BytesCodec, TransposeCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
+from zarr.storage import LocalStore
 
 
 class ChunkEncoder:
@@ -115,7 +120,7 @@ class ChunkEncoder:
         n_axes = len(self.array.shape)
         prefix = self.array.path
         fill = self.array.metadata.fill_value
-        writes: dict[str, Any] = {}
+        writes: dict[str, bytes | None] = {}
         for k in range(n_chunks):
             key = self.array.metadata.encode_chunk_key((first_chunk + k,) + (0,) * (n_axes - 1))
             key = f"{prefix}/{key}" if prefix else key
@@ -129,16 +134,39 @@ class ChunkEncoder:
             if (not chunk.any()) if not fill else bool(np.all(chunk == fill)):
                 writes[key] = None
             else:
-                writes[key] = self._prototype.buffer.from_bytes(self.encode(chunk))
-        sync(_store_all(self.array.store, writes))
+                writes[key] = self.encode(chunk)
+        store = self.array.store
+        root = getattr(store, "root", None)
+        if isinstance(store, LocalStore) and isinstance(root, Path):
+            for key, data in writes.items():
+                _put_file(root / key, data)
+        else:
+            sync(_store_all(store, self._prototype, writes))
 
 
-async def _store_all(store: Any, writes: dict[str, Any]) -> None:
-    for key, buf in writes.items():
-        if buf is None:
+def _put_file(path: Path, data: bytes | None) -> None:
+    """LocalStore's write, in this thread: a temporary `.partial` file renamed over the chunk
+    (atomic; the writer's recovery removes stray `.partial` files), or the chunk removed."""
+    if data is None:
+        path.unlink(missing_ok=True)
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{uuid.uuid4().hex}.partial")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+async def _store_all(store: Any, prototype: Any, writes: dict[str, bytes | None]) -> None:
+    for key, data in writes.items():
+        if data is None:
             await store.delete(key)
         else:
-            await store.set(key, buf)
+            await store.set(key, prototype.buffer.from_bytes(data))
 
 
 def write_rows(array: zarr.Array, encoder: ChunkEncoder | None, start: int, rows: np.ndarray):

@@ -247,12 +247,16 @@ class EpisodeWriter:
         self._meta_arr = self.root[EPISODE_META]
         self._state = np.asarray(self._data["state"][:], dtype=np.float32)
         self._action = np.asarray(self._data["action"][:], dtype=np.float32)
-        self._acc = {
+        self._acc_arrays = {
             cam: {
-                name: np.asarray(self.root[f"{POINTMAP_ACC}/{cam}/{name}"][:])
+                name: self.root[f"{POINTMAP_ACC}/{cam}/{name}"]
                 for name in ("count", "moments", "hist")
             }
             for cam in self.cameras
+        }
+        self._acc = {
+            cam: {name: np.asarray(arr[:]) for name, arr in arrays.items()}
+            for cam, arrays in self._acc_arrays.items()
         }
         self._pointmap_quant = fixed_scale_limits(
             self.layout["codecs"][self.layout["camera_arrays"]["pointmap"]["codec"]]
@@ -359,7 +363,7 @@ class EpisodeWriter:
         self._meta_arr[index] = json.dumps(meta, default=_json_default)
         for cam, acc in accs.items():
             for name in ("count", "moments", "hist"):
-                target = self.root[f"{POINTMAP_ACC}/{cam}/{name}"]
+                target = self._acc_arrays[cam][name]
                 target.resize((index + 1, *target.shape[1:]))
                 target[index] = acc[name]
         # 3. commit

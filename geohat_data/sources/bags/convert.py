@@ -39,6 +39,7 @@ from geohat_data.sources.bags.decode import (
 from geohat_data.sources.bags.lowdim import parse_lowdim
 from geohat_data.sources.bags.reader import (
     BagError,
+    LazyBlob,
     Recording,
     check_counts,
     find_recordings,
@@ -425,7 +426,8 @@ class _RecordingConverter:
             extract = self._extractors(roles)
             counts: dict[str, int] = {}
             info_body: dict[str, bytes] = {}
-            for topic, bag_ns, raw in iter_raw(reader, self.rec, list(by_topic)):
+            lazy = [st.topic for st in images.values()]
+            for topic, bag_ns, raw in iter_raw(reader, self.rec, list(by_topic), lazy=lazy):
                 counts[topic] = counts.get(topic, 0) + 1
                 for role, target in by_topic[topic]:
                     if isinstance(target, _ImageStream):
@@ -498,7 +500,8 @@ class _RecordingConverter:
         self, st: _ImageStream, images: dict[str, _ImageStream], raw: bytes, bag_ns: int, ros1: bool
     ) -> None:
         st.count += 1
-        stamp = stamp_from_raw(raw, ros1) if st.has_header else 0
+        head = raw.head if isinstance(raw, LazyBlob) else raw
+        stamp = stamp_from_raw(head, ros1) if st.has_header else 0
         if st.clock is None:
             st.boot.append((stamp, bag_ns, raw))
             span = bag_ns - st.boot[0][1]
@@ -567,7 +570,12 @@ class _RecordingConverter:
                 for k, chosen_ns, item in align.NearestSelector.unwrap(st.selector.flush()):
                     st.frames[k] = (chosen_ns, self._decode(st, item))
 
-    def _decode(self, st: _ImageStream, raw: bytes) -> np.ndarray:
+    def _decode(self, st: _ImageStream, raw: bytes | LazyBlob) -> np.ndarray:
+        if isinstance(raw, LazyBlob):
+            try:
+                raw = raw.load()
+            except Exception as exc:
+                raise BagError(self.rec.path, f"reading failed ({exc})", st.topic) from exc
         msg = self._deserialize(raw, st.topic, st.msgtype)
         st.decoded += 1
         cam_spec = self.spec["cameras"][st.camera]

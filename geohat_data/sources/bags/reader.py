@@ -229,8 +229,8 @@ def resolve_topic(available: dict[str, Any], candidates: str | Sequence[str] | N
 
 
 def iter_raw(
-    reader: Any, recording: Recording, topics: Sequence[str]
-) -> Iterator[tuple[str, int, bytes | memoryview]]:
+    reader: Any, recording: Recording, topics: Sequence[str], lazy: Sequence[str] = ()
+) -> Iterator[tuple[str, int, bytes | memoryview | LazyBlob]]:
     """(topic, bag time ns, raw bytes) of the given topics in bag-time order; a read failure
     (truncated chunk, corrupt database) becomes a BagError naming the file and the last topic.
 
@@ -240,14 +240,17 @@ def iter_raw(
     of image frames the grid never uses are never copied), ROS2 sqlite3 storages with one query
     per file over a memory-mapped database (`_sqlite_messages`), and MCAP files whose chunks are
     all uncompressed through a memory map as well (`_mcap_messages`). Compressed MCAP chunks,
-    message-compressed ROS2 bags and anything else go through rosbags."""
+    message-compressed ROS2 bags and anything else go through rosbags.
+
+    Messages of the `lazy` topics may come as a `LazyBlob` (sqlite3 storage): its first bytes
+    (header stamp) are read, the rest only if the caller loads it."""
     conns = [c for c in reader.connections if c.topic in set(topics)]
     last_topic: str | None = None
     try:
         if is_ros1(reader) and conns and all(_ros1_part(c) is not None for c in conns):
             messages = _ros1_messages(conns)
         elif conns and (plan := _ros2_plan(conns, "sqlite3")) is not None:
-            messages = _sqlite_messages(plan)
+            messages = _sqlite_messages(plan, set(lazy))
         elif conns and (plan := _ros2_plan(conns, "mcap")) is not None:
             messages = _mcap_messages(plan)
         else:
@@ -318,23 +321,69 @@ def _same_topic(conn: Any, stored: Any) -> bool:
 _SQLITE_MMAP_BYTES = 1 << 40  # map the whole file: about half the time of sqlite's page reads
 
 
-def _sqlite_messages(plan: list[tuple[Any, dict[int, Any]]]) -> Iterator[tuple[Any, int, bytes]]:
-    import sqlite3
+class LazyBlob:
+    """A sqlite3-stored message whose data is read when needed: `head` holds its first bytes
+    (enough for a header stamp), `load()` the whole message."""
 
-    for storage, ids in plan:
-        con = sqlite3.connect(f"file:{storage.path}?immutable=1", uri=True)
-        try:
-            con.execute(f"PRAGMA mmap_size={_SQLITE_MMAP_BYTES}")
-            marks = ",".join("?" * len(ids))
-            rows = con.execute(
-                "SELECT topic_id, timestamp, data FROM messages "
-                f"WHERE topic_id IN ({marks}) ORDER BY timestamp",
-                tuple(ids),
-            )
-            for topic_id, timestamp, data in rows:
-                yield ids[topic_id], timestamp, data
-        finally:
+    __slots__ = ("head", "_db", "_rowid")
+    HEAD_BYTES = 32
+
+    def __init__(self, head: bytes, db: _SqliteFile, rowid: int) -> None:
+        self.head, self._db, self._rowid = head, db, rowid
+
+    def load(self) -> bytes:
+        with self._db.connection().blobopen("messages", "data", self._rowid, readonly=True) as b:
+            return b.read()
+
+
+class _SqliteFile:
+    """One database file, read-only and memory-mapped; reopened if a LazyBlob outlives the
+    query that made it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._con: Any = None
+
+    def connection(self) -> Any:
+        import sqlite3
+
+        if self._con is None:
+            self._con = sqlite3.connect(f"file:{self.path}?immutable=1", uri=True)
+            self._con.execute(f"PRAGMA mmap_size={_SQLITE_MMAP_BYTES}")
+        return self._con
+
+    def close(self) -> None:
+        con, self._con = self._con, None
+        if con is not None:
             con.close()
+
+
+def _sqlite_messages(
+    plan: list[tuple[Any, dict[int, Any]]], lazy_topics: set[str]
+) -> Iterator[tuple[Any, int, bytes | LazyBlob]]:
+    for storage, ids in plan:
+        db = _SqliteFile(storage.path)
+        try:
+            con = db.connection()
+            lazy_ids = tuple(i for i, c in ids.items() if c.topic in lazy_topics)
+            # A lazy row's data column is never loaded by the query: only blobopen reads it.
+            data = (
+                f"CASE WHEN topic_id IN ({','.join('?' * len(lazy_ids))}) THEN NULL ELSE data END"
+                if lazy_ids
+                else "data"
+            )
+            rows = con.execute(
+                f"SELECT id, topic_id, timestamp, {data} FROM messages "
+                f"WHERE topic_id IN ({','.join('?' * len(ids))}) ORDER BY timestamp",
+                (*lazy_ids, *ids),
+            )
+            for rowid, topic_id, timestamp, raw in rows:
+                if raw is None and topic_id in lazy_ids:
+                    with con.blobopen("messages", "data", rowid, readonly=True) as b:
+                        raw = LazyBlob(b.read(LazyBlob.HEAD_BYTES), db, rowid)
+                yield ids[topic_id], timestamp, raw
+        finally:
+            db.close()
 
 
 _MCAP_MESSAGE = 0x05
