@@ -7,8 +7,9 @@ with rosbags' writers (tests/helpers/bags.py). Printed, all measured in this run
     any rosbags-based converter pays;
   * decode + align (episodes in memory, no store), one core, in this process;
   * end to end into a dataset through EpisodeWriter, one core (`workers=1`; again with the
-    process pinned to one CPU, threads included), all cores (the default: the writer plus
-    cores - 1 decoding workers) and the writer plus one worker per core;
+    process pinned to one CPU, threads included), `convert`'s default (one process for under 3
+    recordings, else the writer plus cores - 1 decoding workers), and the worker pool forced:
+    the writer plus cores - 1 workers, and the writer plus one worker per core;
   * the EpisodeWriter share (the same episodes appended again, timed alone).
 Each figure is "x real time" (recorded s / wall s), a ratio against the baseline, and the CPU
 seconds used (this process and its workers): "x per core" = recorded s / CPU s is the one-core
@@ -31,6 +32,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))  # tests.helpers writes the bags
 
+import geohat_data.sources.bags.convert as bag_convert  # noqa: E402
 from geohat_data.sources.bags import convert_bags, convert_recording, find_recordings, load_bag_map  # noqa: E402
 from geohat_data.sources.bags.convert import _worker_init  # noqa: E402
 from geohat_data.store.writer import EpisodeWriter  # noqa: E402
@@ -141,8 +143,14 @@ def run_format(fmt: str, args: argparse.Namespace, tmp: Path) -> None:
         finally:
             os.sched_setaffinity(0, allowed)
     cores = os.cpu_count() or 1
-    t_all, c_all, _ = best_of(args.repeat, end_to_end(args.workers))
-    t_all2, c_all2, _ = best_of(args.repeat, end_to_end(cores))
+    t_default, c_default, _ = best_of(args.repeat, end_to_end(None))
+    # The pool lines force the worker pool, which the default skips for under 3 recordings.
+    min_pool, bag_convert._MIN_POOL_RECORDINGS = bag_convert._MIN_POOL_RECORDINGS, 0
+    try:
+        t_all, c_all, _ = best_of(args.repeat, end_to_end(args.workers))
+        t_all2, c_all2, _ = best_of(args.repeat, end_to_end(cores))
+    finally:
+        bag_convert._MIN_POOL_RECORDINGS = min_pool
 
     def line(label: str, secs: float, cpu: float) -> str:
         return (
@@ -158,11 +166,12 @@ def run_format(fmt: str, args: argparse.Namespace, tmp: Path) -> None:
     print(line("end to end, 1 core (workers=1)", t_one, c_one))
     if pinned is not None:
         print(line("end to end, pinned to one CPU (workers=1)", pinned[0], pinned[1]))
+    print(line("end to end, `convert` default", t_default, c_default))
     default = args.workers or max(1, cores - 1)
-    print(line(f"end to end, all cores (writer + {default} worker(s))", t_all, c_all))
-    print(line(f"end to end, writer + {cores} workers", t_all2, c_all2))
+    print(line(f"end to end, pool: writer + {default} worker(s)", t_all, c_all))
+    print(line(f"end to end, pool: writer + {cores} workers", t_all2, c_all2))
     print(
-        f"  parallel speed-up {t_one / min(t_all, t_all2):.2f}x on {cores} cores; "
+        f"  pool speed-up {t_one / min(t_all, t_all2):.2f}x on {cores} cores; "
         f"load average after: {os.getloadavg()[0]:.2f}"
     )
 

@@ -117,7 +117,7 @@ def validate(path: Path, as_json: bool, no_images: bool) -> None:
     type=int,
     default=None,
     help="ROS bags: processes decoding recordings while this one writes (default: cores - 1, "
-    "at least 1; 1: decode and write in this process).",
+    "at least 1, from 3 recordings on; 1: decode and write in this process).",
 )
 @click.option(
     "--full-hash",

@@ -58,6 +58,7 @@ MAP_SCHEMA = "bag_map"
 NS = align.NS
 _BOOTSTRAP_NS = NS  # first second of each image stream: fit its clock and frame period
 _FOREIGN_WAIT_NS = 3 * NS  # longest a foreign-clock stream waits for its siblings' fits
+_MIN_POOL_RECORDINGS = 3  # fewer to convert: the default works in one process
 
 _IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 _JOINT_TYPES = ("sensor_msgs/msg/JointState",)
@@ -1217,7 +1218,8 @@ def convert_bags(
     so a rerun after a crash or with new bags converts only what is missing. A bad recording is
     reported (file, topic, reason) and skipped; the others still convert. `workers` spawned
     processes decode and align while this process writes (default: one per core but one, at
-    least one; 1: everything in this process, no pool).
+    least one, once there are 3 or more recordings to convert; 1: everything in this process,
+    no pool).
     `task` defaults to the existing dataset's task, else to the input folder's name.
     """
     from tqdm import tqdm
@@ -1284,7 +1286,14 @@ def convert_bags(
 
         cores = os.cpu_count() or 1
         # By default the writer keeps one core: decoding on the others overlaps with writing.
-        in_process = workers == 1 or (workers is None and cores == 1) or len(todo) <= 1
+        # For a few recordings one process is faster: starting workers and filling the
+        # pipeline costs about one recording's decode (bench/bench_bags.py: 2 recordings
+        # 0.8x, 6 recordings 1.2x, 8 recordings 1.55x on 2 cores).
+        in_process = (
+            workers == 1
+            or (workers is None and (cores == 1 or len(todo) < _MIN_POOL_RECORDINGS))
+            or len(todo) <= 1
+        )
         n_workers = max(1, min(workers or cores - 1, len(todo) or 1))
         bar = tqdm(total=len(todo), desc="bags", unit="rec", disable=not progress)
 
