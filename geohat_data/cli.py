@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from geohat_data import __version__
+from geohat_data.cli_options import sim_scene_options
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -357,25 +358,7 @@ def tasks(as_json: bool) -> None:
 )
 @click.option("--seed-start", type=int, default=None, help="First seed (default: the task's seed).")
 @click.option("--max-attempts", type=int, default=None, help="Stop after this many attempts.")
-@click.option(
-    "--sim-backend",
-    type=click.Choice(["cpu", "gpu"]),
-    default=None,
-    help="Override the task's simulation backend.",
-)
-@click.option(
-    "--asset-dir",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="ManiSkill asset folder (default: $MS_ASSET_DIR/data or ~/.maniskill/data).",
-)
-@click.option(
-    "--checkpoints",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="MS-HAB checkpoint root (default: $GEOHAT_MSHAB_CHECKPOINTS, "
-    "<asset-dir>/mshab_checkpoints or ./mshab_checkpoints).",
-)
+@sim_scene_options()
 @click.option(
     "--expert-checkpoint",
     type=click.Path(exists=True, path_type=Path),
@@ -411,7 +394,11 @@ def collect(
     command after a crash, Ctrl-C or kill and it continues with untried seeds."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
-    from geohat_data.sources.sim.collector import CollectionMismatchError, rollout_spec_for_task
+    from geohat_data.sources.sim.collector import (
+        CollectionMismatchError,
+        check_env_batching,
+        rollout_spec_for_task,
+    )
     from geohat_data.sources.sim.collector import collect as run_collect
     from geohat_data.sources.sim.tasks import load_catalog
     from geohat_data.store.lock import StoreLockedError
@@ -455,13 +442,13 @@ def collect(
         n_workers = (
             workers if workers is not None else min(task.num_envs("cpu"), os.cpu_count() or 1)
         )
-        # ManiSkill's CPU sim holds one env per process: batching is the GPU path only.
+        # ManiSkill's CPU sim holds one env per process: batching is the GPU path only
+        # (collector.check_env_batching refuses the rest, for Python callers too).
         cpu_sim = backend in ("cpu", "physx_cpu")
-        if num_envs is not None and num_envs > 1 and (cpu_sim or n_workers > 0):
-            _fail(
-                f"--num-envs {num_envs} batches envs in one process, which needs the GPU sim "
-                "(--sim-backend gpu) and --workers 0; on CPU use --workers N instead"
-            )
+        try:
+            check_env_batching(backend, n_workers, num_envs)
+        except ValueError as exc:
+            _fail(str(exc))
         batch = num_envs or (task.num_envs(backend) if n_workers == 0 and not cpu_sim else 1)
         try:
             report = run_collect(

@@ -191,6 +191,35 @@ def test_mshab_task_without_assets_fails_fast(tmp_path: Path) -> None:
     assert not (tmp_path / "f.zarr").exists() and not (tmp_path / "assets").exists()
 
 
+def test_env_batching_on_the_cpu_sim_is_refused_before_anything_is_made(tmp_path: Path) -> None:
+    from geohat_data.sources.sim.collector import check_env_batching
+
+    check_env_batching("gpu", 0, 64)  # the GPU-sim batch
+    check_env_batching("cpu", 2, 1)  # one env per worker process
+    for backend, workers in (("cpu", 0), ("physx_cpu", 0), ("gpu", 2)):
+        with pytest.raises(ValueError, match="num_envs=4 .* needs the GPU sim"):
+            check_env_batching(backend, workers, 4)
+    spec = rollout_spec_for_task(get_task("builtin_pick_cube"), sim_backend="cpu")
+    with pytest.raises(ValueError, match="num_envs=2 .*CPU sim holds one env per process"):
+        collect(spec, tmp_path / "p.zarr", episodes=1, workers=0, num_envs=2, progress=False)
+    assert not (tmp_path / "p.zarr").exists()
+    result = _cli(
+        "collect",
+        "--task",
+        "builtin_pick_cube",
+        "--episodes",
+        "1",
+        "--num-envs",
+        "2",
+        "--workers",
+        "0",
+        "-o",
+        str(tmp_path / "c.zarr"),
+    )
+    assert result.returncode == 2 and "--sim-backend gpu" in result.stderr
+    assert not (tmp_path / "c.zarr").exists()
+
+
 def test_sb3_expert_failures_are_dropped_and_counted(tmp_path: Path) -> None:
     from geohat_data.sources.sim.train_expert import train_expert
 

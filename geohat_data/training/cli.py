@@ -12,6 +12,8 @@ from pathlib import Path
 
 import click
 
+from geohat_data.cli_options import sim_scene_options
+
 
 def _fail(message: str, code: int = 2) -> None:
     click.echo(f"error: {message}", err=True)
@@ -249,25 +251,7 @@ def train_cmd(
 @click.option(
     "--device", default=None, help="Policy device in this process (default: cuda if available)."
 )
-@click.option(
-    "--sim-backend",
-    type=click.Choice(["cpu", "gpu"]),
-    default=None,
-    help="Override the task's simulation backend.",
-)
-@click.option(
-    "--asset-dir",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="ManiSkill asset folder (MS-HAB tasks).",
-)
-@click.option(
-    "--checkpoints",
-    "checkpoint_root",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="MS-HAB checkpoint root (MS-HAB tasks).",
-)
+@sim_scene_options(checkpoints_param="checkpoint_root")
 @click.option(
     "--json-out",
     type=click.Path(dir_okay=False, path_type=Path),

@@ -419,7 +419,7 @@ def evaluate(
     """
     from tqdm.auto import tqdm
 
-    from geohat_data.sources.sim.collector import rollout_spec_for_task
+    from geohat_data.sources.sim.collector import check_env_batching, rollout_spec_for_task
     from geohat_data.sources.sim.tasks import get_task
     from geohat_data.training.checkpoint import load_policy
 
@@ -478,6 +478,7 @@ def evaluate(
     gpu_sim = backend in ("gpu", "physx_cuda")
     if workers is None:
         workers = 0 if gpu_sim else min(os.cpu_count() or 1, spec_task.num_envs("cpu"), len(todo))
+    check_env_batching(backend, workers, num_envs)
     results: list[EpisodeResult] = []
     predict_s: list[float] = []
     bar = tqdm(

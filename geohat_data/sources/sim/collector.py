@@ -206,6 +206,36 @@ def reset_envs(env: Any, seeds: list[int | None], env_ids: list[int] | None = No
     return obs
 
 
+GPU_SIM_BACKENDS = ("gpu", "physx_cuda", "cuda")
+
+
+def spec_sim_backend(spec: RolloutSpec) -> str:
+    """The ManiSkill sim backend a spec asks for ('auto' when it names none)."""
+    return str(
+        spec.env_kwargs.get("sim_backend") or spec.env_factory_args.get("sim_backend") or "auto"
+    )
+
+
+def check_env_batching(backend: str, workers: int, num_envs: int | None) -> None:
+    """Refuse a batch of envs in one process where ManiSkill cannot run one: its CPU sim holds
+    one env per process, so batching needs the GPU sim and workers == 0. 'auto' counts as the
+    GPU sim only when CUDA is there."""
+    if num_envs is None or num_envs <= 1:
+        return
+    gpu = backend in GPU_SIM_BACKENDS
+    if backend == "auto":
+        import torch
+
+        gpu = torch.cuda.is_available()
+    if not gpu or workers > 0:
+        raise ValueError(
+            f"num_envs={num_envs} (--num-envs) batches envs in one process, which needs the GPU "
+            "sim (--sim-backend gpu) and workers=0 (--workers 0); ManiSkill's CPU sim holds one "
+            f"env per process (sim backend here: {backend!r}, workers={workers}): use "
+            "workers=N (--workers N) instead"
+        )
+
+
 def limit_worker_threads() -> None:
     """One thread per worker process (torch, OpenMP, lavapipe): the workers fill the cores."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
@@ -436,6 +466,7 @@ def collect(
 
     if not 0 <= shard < num_shards:
         raise ValueError(f"--shard {shard} must be in 0..{num_shards - 1}")
+    check_env_batching(spec_sim_backend(spec), workers, num_envs)
     embodiment = spec_embodiment(spec)
     camera_sizes = {name: {"height": 128, "width": 128} for name in spec.cameras.values()}
     record = {
