@@ -60,6 +60,7 @@ def array_specs(
     action_dim: int,
 ) -> dict[str, ArraySpec]:
     """All arrays a store with these cameras and dimensions holds, keyed by path under data/."""
+
     def spec_of(key: str, spec: dict[str, Any], sizes: dict[str, int]) -> ArraySpec:
         shape = _resolve_shape(spec["step_shape"], sizes, key)
         return ArraySpec(

@@ -395,13 +395,9 @@ def _mcap_messages(plan: list[tuple[Any, dict[int, Any]]]) -> Iterator[tuple[Any
     """Messages of uncompressed, indexed MCAP files in rosbags' order: chunks merged by
     (log time, chunk offset), each chunk's messages sorted stably by log time."""
     for storage, ids in plan:
-        with open(storage.path, "rb") as fh:
-            size = os.fstat(fh.fileno()).st_size
-            mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else None
-        if mapped is None:
-            continue
-        view = memoryview(mapped)
-        try:
+        with _mapped(storage.path) as view:
+            if view is None:
+                continue
             chunks = [
                 _mcap_chunk(view, info, ids)
                 for info in storage.chunks
@@ -409,10 +405,25 @@ def _mcap_messages(plan: list[tuple[Any, dict[int, Any]]]) -> Iterator[tuple[Any
             ]
             for item in heapq.merge(*chunks, key=lambda m: (m[0], m[1])):
                 yield item[2], item[0], item[3]
-        finally:
-            del view
-            with suppress(BufferError):
-                mapped.close()
+
+
+@contextmanager
+def _mapped(path: Path) -> Iterator[memoryview | None]:
+    """A read-only memory map of a file as a memoryview (None for an empty file). Views still
+    held after the block keep it mapped until they are gone."""
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else None
+    if mapped is None:
+        yield None
+        return
+    view = memoryview(mapped)
+    try:
+        yield view
+    finally:
+        del view
+        with suppress(BufferError):  # views still held elsewhere: the GC unmaps it later
+            mapped.close()
 
 
 def _mcap_chunk(view: memoryview, info: Any, ids: dict[int, Any]) -> list[tuple]:
@@ -430,7 +441,9 @@ def _mcap_chunk(view: memoryview, info: Any, ids: dict[int, Any]) -> list[tuple]
         body = pos + 9
         pos = body + length
         if pos > end:
-            raise ValueError(f"a record runs past the end of the chunk at {info.chunk_start_offset}")
+            raise ValueError(
+                f"a record runs past the end of the chunk at {info.chunk_start_offset}"
+            )
         if op != _MCAP_MESSAGE:
             continue
         channel, _, log_time, _ = _MCAP_MESSAGE_HEAD.unpack_from(records, body)
@@ -490,13 +503,9 @@ def _ros1_messages(conns: list[Any]) -> Iterator[tuple[Any, int, memoryview]]:
 def _ros1_part_messages(part: Any, conns: list[Any]) -> Iterator[tuple[Any, int, memoryview]]:
     """One ROS1 file's messages of `conns` in time order, as rosbags' Reader.messages yields
     them (same index, same tie order), with zero-copy data for uncompressed chunks."""
-    with open(part.path, "rb") as fh:
-        size = os.fstat(fh.fileno()).st_size
-        mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else None
-    if mapped is None:
-        return
-    view = memoryview(mapped)
-    try:
+    with _mapped(part.path) as view:
+        if view is None:
+            return
         chunk_at, chunk = -1, view[:0]
         # (time, k) keys: ties keep the order of `conns`, as heapq.merge of the index lists does.
         index = heapq.merge(
@@ -531,10 +540,6 @@ def _ros1_part_messages(part: Any, conns: list[Any]) -> Iterator[tuple[Any, int,
             if pos + dlen > len(chunk):
                 raise ValueError("a message runs past the end of its chunk")
             yield conns[k], time_ns, chunk[pos : pos + dlen]
-    finally:
-        del chunk, view
-        with suppress(BufferError):  # views still held elsewhere: the GC unmaps it later
-            mapped.close()
 
 
 def check_counts(recording: Recording, expected: dict[str, int], read: dict[str, int]) -> None:
