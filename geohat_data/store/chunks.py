@@ -28,7 +28,7 @@ from zarr.storage import LocalStore
 
 
 class ChunkEncoder:
-    """Encoder of one array's whole chunks along axis 0 (the step axis)."""
+    """Encodes and stores one array's chunks along axis 0 (the step axis)."""
 
     def __init__(self, array: zarr.Array, codecs: list[tuple[str, Any]]) -> None:
         self.array = array
@@ -43,7 +43,7 @@ class ChunkEncoder:
     def for_array(cls, array: zarr.Array) -> ChunkEncoder | None:
         """An encoder, or None where zarr must do the writing (sharding, chunks that split
         a step, codecs other than transpose / numcodecs filters / bytes / Blosc / numcodecs
-        compressors)."""
+        compressors, or a zarr whose codec objects no longer expose their numcodecs codec)."""
         meta = array.metadata
         if getattr(meta, "zarr_format", None) != 3 or array.shards is not None:
             return None
@@ -58,7 +58,7 @@ class ChunkEncoder:
                 codecs.append(("filter", numcodec))
             elif isinstance(codec, BytesCodec):
                 codecs.append(("bytes", codec.endian.value if codec.endian else None))
-            elif isinstance(codec, BloscCodec):
+            elif isinstance(codec, BloscCodec) and hasattr(codec, "_blosc_codec"):
                 codecs.append(("compress", codec._blosc_codec))
             elif isinstance(codec, BytesBytesCodec) and numcodec is not None:
                 codecs.append(("compress", numcodec))
