@@ -49,8 +49,9 @@ class Episode:
     def length(self) -> int:
         return int(self.state.shape[0])
 
-    def check(self, image_size: tuple[int, int] | None = None) -> None:
-        """Raise ValueError naming the array at fault if shapes, dtypes or lengths disagree."""
+    def check(self, image_size: tuple[int, int] | dict[str, tuple[int, int]] | None = None) -> None:
+        """Raise ValueError naming the array at fault if shapes, dtypes or lengths disagree.
+        `image_size`: (H, W) every camera must have, or {camera: (H, W)}."""
         t = self.length
         if t == 0:
             raise ValueError("episode has no steps")
@@ -66,10 +67,9 @@ class Episode:
                     f"{name}/rgb must be (T, H, W, 3) uint8; got {cam.rgb.shape} {cam.rgb.dtype}"
                 )
             h, w = cam.rgb.shape[1:3]
-            if image_size is not None and (h, w) != tuple(image_size):
-                raise ValueError(
-                    f"{name}/rgb is {h}x{w}, the dataset stores {image_size[0]}x{image_size[1]}"
-                )
+            want = image_size.get(name) if isinstance(image_size, dict) else image_size
+            if want is not None and (h, w) != tuple(want):
+                raise ValueError(f"{name}/rgb is {h}x{w}, the dataset stores {want[0]}x{want[1]}")
             if cam.pointmap.shape != (t, h, w, 3):
                 raise ValueError(
                     f"{name}/pointmap must be {(t, h, w, 3)}; got {cam.pointmap.shape}"

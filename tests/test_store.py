@@ -186,6 +186,28 @@ def test_pointmap_accumulator_matches_direct_figures() -> None:
     assert bad["invalid_nonzero"] and not bad["finite"]
 
 
+def test_episode_image_size_is_checked_per_camera(tmp_path: Path, emb: Embodiment) -> None:
+    from geohat_data.episode import CameraFrames
+
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0])
+    ep = synthetic_episode(emb, 5, seed=1)
+    wrist = ep.cameras["wrist"]
+    ep.cameras["wrist"] = CameraFrames(
+        rgb=wrist.rgb[:, :-2],
+        pointmap=wrist.pointmap[:, :-2],
+        pointmap_valid=wrist.pointmap_valid[:, :-2],
+        intrinsic_cv=wrist.intrinsic_cv,
+    )
+    h, w = ep.cameras["head"].rgb.shape[1:3]
+    with EpisodeWriter(path) as w_:
+        with pytest.raises(
+            ValueError, match=f"wrist/rgb is {h - 2}x{w}, the dataset stores {h}x{w}"
+        ):
+            w_.append(ep)
+        assert w_.num_episodes == 1
+
+
 def test_chunk_encoder_writes_the_bytes_zarr_writes(
     tmp_path: Path, emb: Embodiment, monkeypatch: pytest.MonkeyPatch
 ) -> None:

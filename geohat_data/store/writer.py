@@ -287,8 +287,7 @@ class EpisodeWriter:
             raise ValueError(
                 f"{self.path}: episode has cameras {sorted(ep.cameras)}, store has {sorted(cams)}"
             )
-        for cam in ep.cameras:
-            ep.check(image_size=(cams[cam]["height"], cams[cam]["width"]))
+        ep.check(image_size={cam: (cams[cam]["height"], cams[cam]["width"]) for cam in cams})
         if ep.state.shape[1] != self.embodiment.state_dim:
             raise ValueError(
                 f"state has {ep.state.shape[1]} dims, embodiment '{self.embodiment.name}' has {self.embodiment.state_dim}"
