@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import queue
 import time
 import traceback
 from collections.abc import Callable
@@ -314,6 +313,8 @@ def _run_with_workers(
     handle: Callable[[EpisodeResult], None],
     on_predict: Callable[[float], None],
 ) -> None:
+    from geohat_data.sources.sim.collector import stop_workers, worker_messages
+
     ctx = mp.get_context("spawn")
     jobs: Any = ctx.Queue()
     results: Any = ctx.Queue()
@@ -328,28 +329,13 @@ def _run_with_workers(
     for p in procs:
         p.start()
     try:
-        alive = workers
-        while alive:
-            try:
-                kind, pid, payload = results.get(timeout=5.0)
-            except queue.Empty:
-                if not any(p.is_alive() for p in procs):
-                    raise RuntimeError("all evaluation workers died without reporting") from None
-                continue
-            if kind == "error":
-                raise RuntimeError(f"evaluation worker {pid} failed:\n{payload}")
-            if kind == "exit":
-                alive -= 1
-            elif kind == "result":
+        for kind, payload in worker_messages(results, procs, "evaluation"):
+            if kind == "result":
                 handle(payload)
             elif kind == "predict":
                 on_predict(payload)
     finally:
-        deadline = time.time() + 10
-        for p in procs:
-            p.join(timeout=max(0.0, deadline - time.time()))
-            if p.is_alive():
-                p.terminate()
+        stop_workers(procs)
 
 
 # ------------------------------------------------------------------------------- evaluate

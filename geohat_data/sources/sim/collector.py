@@ -206,6 +206,35 @@ def reset_envs(env: Any, seeds: list[int | None], env_ids: list[int] | None = No
     return obs
 
 
+def worker_messages(results: Any, procs: list[Any], what: str) -> Iterator[tuple[str, Any]]:
+    """(kind, payload) of every message spawned workers put on `results` as (kind, pid,
+    payload), until each has sent "exit"; a worker's "error" is raised here, and so is the
+    silence of workers that all died without a word."""
+    alive = len(procs)
+    while alive:
+        try:
+            kind, pid, payload = results.get(timeout=5.0)
+        except queue.Empty:
+            if not any(p.is_alive() for p in procs):
+                raise RuntimeError(f"all {what} workers died without reporting") from None
+            continue
+        if kind == "error":
+            raise RuntimeError(f"{what} worker {pid} failed:\n{payload}")
+        if kind == "exit":
+            alive -= 1
+        else:
+            yield kind, payload
+
+
+def stop_workers(procs: list[Any], timeout_s: float = 10.0) -> None:
+    """Join the workers within `timeout_s` in all; terminate the ones still running."""
+    deadline = time.time() + timeout_s
+    for p in procs:
+        p.join(timeout=max(0.0, deadline - time.time()))
+        if p.is_alive():
+            p.terminate()
+
+
 GPU_SIM_BACKENDS = ("gpu", "physx_cuda", "cuda")
 
 
@@ -636,21 +665,10 @@ def _collect_with_workers(spec, workers, seeds, handle, want_more, report) -> di
                 in_flight += 1
             else:
                 tasks.put(None)
-        alive = workers
-        while alive:
-            try:
-                kind, pid, payload = results.get(timeout=5.0)
-            except queue.Empty:
-                if not any(p.is_alive() for p in procs):
-                    raise RuntimeError("all collection workers died without reporting") from None
-                continue
+        for kind, payload in worker_messages(results, procs, "collection"):
             if kind == "ready":
                 expert_desc = payload
                 report.expert = payload
-            elif kind == "error":
-                raise RuntimeError(f"collection worker {pid} failed:\n{payload}")
-            elif kind == "exit":
-                alive -= 1
             elif kind == "result":
                 in_flight -= 1
                 handle(payload)
@@ -662,9 +680,5 @@ def _collect_with_workers(spec, workers, seeds, handle, want_more, report) -> di
     finally:
         for _ in procs:
             tasks.put(None)
-        deadline = time.time() + 10
-        for p in procs:
-            p.join(timeout=max(0.0, deadline - time.time()))
-            if p.is_alive():
-                p.terminate()
+        stop_workers(procs)
     return expert_desc
