@@ -120,6 +120,18 @@ def test_env_observation_converts_to_the_dataset_frame(store: Path, run: Any) ->
         drop_conv(raw)
 
 
+def test_evaluate_in_worker_processes_gives_the_same_episodes(run: Any) -> None:
+    """workers > 0: spawned processes, one env each, report through collector.worker_messages."""
+    from geohat_data.training import evaluate
+
+    kw = {"episodes": 2, "runs": 1, "max_steps": 10, "progress": False}
+    here = evaluate(run.checkpoint, TASK, workers=0, **kw)
+    spawned = evaluate(run.checkpoint, TASK, workers=1, **kw)
+    key = [(r.seed, r.steps, r.success) for r in here.results]
+    assert sorted((r.seed, r.steps, r.success) for r in spawned.results) == sorted(key)
+    assert spawned.predict_ms is not None  # timings came back from the worker
+
+
 def test_evaluate_end_to_end_on_a_builtin_task(run: Any, tmp_path: Path) -> None:
     from click.testing import CliRunner
 
