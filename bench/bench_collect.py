@@ -33,10 +33,10 @@ import numpy as np  # noqa: E402
 from geohat_data.sources.sim.collector import (  # noqa: E402
     RolloutSpec,
     collect,
-    make_env,
     rollout_spec_for_task,
 )
 from geohat_data.sources.sim.experts import make_expert  # noqa: E402
+from geohat_data.sources.sim.runtime import make_env  # noqa: E402
 from geohat_data.sources.sim.tasks import get_task  # noqa: E402
 
 

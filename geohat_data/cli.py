@@ -6,11 +6,12 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import click
 
 from geohat_data import __version__
-from geohat_data.cli_options import sim_scene_options
+from geohat_data.cli_options import mshab_run_options, sim_scene_options
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -339,14 +340,16 @@ def tasks(as_json: bool) -> None:
     "--workers",
     type=int,
     default=None,
-    help="Parallel single-env worker processes on CPU (default: the task's num_envs.cpu, "
-    "at most the core count); 0 runs in this process over --num-envs envs (GPU sim).",
+    help="Worker processes with one env each (CPU sim default: the task's num_envs.cpu, at "
+    "most the usable CPUs); 0 runs in this process. The GPU sim runs one batch in this "
+    "process.",
 )
 @click.option(
     "--num-envs",
     type=int,
     default=None,
-    help="Envs batched in one process when --workers 0 (default: the task's for the backend).",
+    help="Envs batched in one process on the GPU sim (default: the task's; MS-HAB: the largest "
+    "multiple of the task plan's scene count up to it).",
 )
 @click.option("--shard", type=int, default=0, show_default=True, help="This machine's shard index.")
 @click.option(
@@ -371,6 +374,7 @@ def tasks(as_json: bool) -> None:
     default=None,
     help="Type of --expert-checkpoint (default: the task's expert type).",
 )
+@mshab_run_options()
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def collect(
     task_name: str,
@@ -387,46 +391,76 @@ def collect(
     checkpoints: Path | None,
     expert_checkpoint: Path | None,
     expert_type: str | None,
+    split: str | None,
+    allow_uneven_scenes: bool,
+    check: bool,
     no_progress: bool,
 ) -> None:
     """Roll out the task's expert, keep successful episodes truncated at their first success, and
     write them (RGB, PointMaps, state, executed actions) to a dataset. Resumable: rerun the same
-    command after a crash, Ctrl-C or kill and it continues with untried seeds."""
+    command after a crash, Ctrl-C or kill and it continues with untried seeds.
+
+    Before booking a GPU for an MS-HAB task, run it with --check: it resolves the task,
+    checkpoint and assets, binds the env kwargs against the installed MS-HAB and ManiSkill,
+    counts the task plan's scenes, prints the plan and exits 0 when ready, 2 otherwise."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
-    from geohat_data.sources.sim.collector import (
-        CollectionMismatchError,
-        check_env_batching,
-        rollout_spec_for_task,
-    )
+    from geohat_data.sources.sim.collector import CollectionMismatchError, rollout_spec_for_task
     from geohat_data.sources.sim.collector import collect as run_collect
+    from geohat_data.sources.sim.mshab_env import MSHABRequirementsError, require_mshab
+    from geohat_data.sources.sim.runtime import plan_env_batching, plan_run
     from geohat_data.sources.sim.tasks import load_catalog
     from geohat_data.store.lock import StoreLockedError
     from geohat_data.store.reader import StoreError
 
     try:
         catalog = load_catalog()
-        task_list = catalog.expand(task_name)
+        task_list = [
+            _task_for_run(t, split, expert_type, expert_checkpoint)
+            for t in catalog.expand(task_name)
+        ]
     except (ConfigError, KeyError, ValueError) as exc:
         _fail(str(exc).strip("'\""))
     pooled = len(task_list) > 1
+
+    def target_of(name: str) -> Path:
+        if out is None:
+            return Path("data") / f"{name}.zarr"
+        return out / f"{name}.zarr" if pooled else out
+
+    if check:
+        ready = True
+        for task in task_list:
+            plan = plan_run(
+                task,
+                episodes=episodes or task.trajectories,
+                workers=workers,
+                num_envs=num_envs,
+                sim_backend=sim_backend,
+                asset_dir=asset_dir,
+                checkpoint_root=checkpoints,
+                expert_checkpoint=expert_checkpoint,
+                allow_uneven_scenes=allow_uneven_scenes,
+                output=target_of(task.name),
+            )
+            click.echo(plan.format())
+            ready = ready and plan.ok
+        sys.exit(0 if ready else 2)
+
     for task in task_list:
         if task.kind == "mshab":
-            from geohat_data.sources.sim.mshab_env import MSHABRequirementsError, require_mshab
-
             try:
                 require_mshab(
                     task,
                     asset_dir=asset_dir,
                     checkpoint_root=checkpoints,
-                    sim_backend=sim_backend or task.sim_backend,
+                    sim_backend=sim_backend,
+                    expert_checkpoint=expert_checkpoint,
                 )
             except MSHABRequirementsError as exc:
                 _fail(str(exc))
     failed = 0
     for task in task_list:
-        if expert_type is not None:
-            task = task.replace(expert={"type": expert_type, "checkpoint": str(expert_checkpoint)})
         spec = rollout_spec_for_task(
             task,
             asset_dir=asset_dir,
@@ -434,33 +468,23 @@ def collect(
             expert_checkpoint=expert_checkpoint,
             sim_backend=sim_backend,
         )
-        if out is None:
-            target = Path("data") / f"{task.name}.zarr"
-        else:
-            target = out / f"{task.name}.zarr" if pooled else out
-        backend = sim_backend or task.sim_backend
-        n_workers = (
-            workers if workers is not None else min(task.num_envs("cpu"), os.cpu_count() or 1)
-        )
-        # ManiSkill's CPU sim holds one env per process: batching is the GPU path only
-        # (collector.check_env_batching refuses the rest, for Python callers too).
-        cpu_sim = backend in ("cpu", "physx_cpu")
         try:
-            check_env_batching(backend, n_workers, num_envs)
+            plan_env_batching(spec, None, workers, num_envs)
         except ValueError as exc:
             _fail(str(exc))
-        batch = num_envs or (task.num_envs(backend) if n_workers == 0 and not cpu_sim else 1)
+        target = target_of(task.name)
         try:
             report = run_collect(
                 spec,
                 target,
                 episodes=episodes or task.trajectories,
-                workers=n_workers,
-                num_envs=batch,
+                workers=workers,
+                num_envs=num_envs,
                 seed_start=task.seed if seed_start is None else seed_start,
                 shard=shard,
                 num_shards=num_shards,
                 max_attempts=max_attempts,
+                allow_uneven_scenes=allow_uneven_scenes,
                 progress=not no_progress,
             )
         except KeyboardInterrupt:
@@ -478,8 +502,27 @@ def collect(
             click.echo(f"error: {task.name}: {exc}", err=True)
             failed += 1
             continue
+        for warning in report.warnings:
+            click.echo(f"warning: {task.name}: {warning}", err=True)
         click.echo(report.summary())
     sys.exit(1 if failed else 0)
+
+
+def _task_for_run(
+    task: Any, split: str | None, expert_type: str | None, expert_checkpoint: Path | None
+) -> Any:
+    """`task` with the run's --split and --expert-type applied (ValueError for a bad mix)."""
+    task = task.with_split(split)
+    if expert_type is not None:
+        if expert_checkpoint is None:
+            raise ValueError("--expert-type names the type of --expert-checkpoint: pass both")
+        expert: dict[str, Any] = {"type": expert_type, "checkpoint": str(expert_checkpoint)}
+        if expert_type.startswith("mshab_"):
+            from geohat_data.sources.sim.mshab_env import checkpoint_files
+
+            expert["config"] = str(checkpoint_files(expert_checkpoint)[1])
+        task = task.replace(expert=expert)
+    return task
 
 
 @main.command("train-expert")

@@ -36,6 +36,41 @@ def sim_scene_options(checkpoints_param: str = "checkpoints") -> Callable[[Any],
         ),
     ]
 
+    return _stack(options)
+
+
+def mshab_run_options() -> Callable[[Any], Any]:
+    """--split, --allow-uneven-scenes, --check: MS-HAB's task plan split, its scene coverage,
+    and the dry run that checks everything up to building the scene (`collect`, `evaluate`)."""
+    return _stack(
+        [
+            click.option(
+                "--split",
+                type=click.Choice(["train", "val"]),
+                default=None,
+                help="MS-HAB task plans and spawns to use (default: the task's, train; evaluate "
+                "held-out episodes with val).",
+            ),
+            click.option(
+                "--allow-uneven-scenes",
+                is_flag=True,
+                help="MS-HAB: accept a --num-envs that is not a multiple of the task plan's "
+                "scene count (some scenes then get more envs than others, some none).",
+            ),
+            click.option(
+                "--check",
+                is_flag=True,
+                help="Check everything up to building the scene (task, checkpoint, assets, env "
+                "kwargs against the installed ManiSkill and MS-HAB, scenes, env batching), print "
+                "the plan and exit: 0 ready, 2 not.",
+            ),
+        ]
+    )
+
+
+def _stack(options: list[Callable[[Any], Any]]) -> Callable[[Any], Any]:
+    """One decorator applying `options` in order (the first is the first in --help)."""
+
     def apply(fn: Any) -> Any:
         for option in reversed(options):
             fn = option(fn)

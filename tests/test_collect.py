@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geohat_data.sources.sim.collector import collect, make_env, rollout_spec_for_task
+from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
+from geohat_data.sources.sim.runtime import make_env
 from geohat_data.sources.sim.tasks import get_task, load_tasks
 from geohat_data.store.merge import merge_stores
 from geohat_data.store.reader import open_store
@@ -191,15 +192,39 @@ def test_mshab_task_without_assets_fails_fast(tmp_path: Path) -> None:
     assert not (tmp_path / "f.zarr").exists() and not (tmp_path / "assets").exists()
 
 
-def test_env_batching_on_the_cpu_sim_is_refused_before_anything_is_made(tmp_path: Path) -> None:
-    from geohat_data.sources.sim.collector import check_env_batching
+def test_truncate_at_success_false_keeps_whole_episodes(tmp_path: Path) -> None:
+    """A task that does not truncate (and keeps every episode) records all max_steps steps."""
+    from geohat_data.store.reader import open_store
 
-    check_env_batching("gpu", 0, 64)  # the GPU-sim batch
-    check_env_batching("cpu", 2, 1)  # one env per worker process
-    for backend, workers in (("cpu", 0), ("physx_cpu", 0), ("gpu", 2)):
+    task = get_task("builtin_pick_cube").replace(
+        truncate_at_success=False, max_steps=15, episode_filter={"type": "none"}
+    )
+    report = collect(
+        rollout_spec_for_task(task), tmp_path / "w.zarr", episodes=1, workers=0, progress=False
+    )
+    assert report.committed == 1
+    store = open_store(tmp_path / "w.zarr")
+    assert store.episode_lengths.tolist() == [15]
+    meta = store.episode_meta(0)
+    assert meta["attempt_steps"] == 15 and meta["truncated_at_success"] is False
+
+
+def test_env_batching_is_one_rule_for_collect_and_evaluate(tmp_path: Path) -> None:
+    from geohat_data.sources.sim.runtime import plan_env_batching
+
+    mshab, builtin = get_task("open_fridge"), get_task("builtin_pick_cube")
+    # The GPU sim (MS-HAB's default) and --num-envs > 1 mean one in-process batch.
+    plan = plan_env_batching(mshab, "gpu", None, 64)
+    assert (plan.workers, plan.num_envs, plan.in_process) == (0, 64, True)
+    assert plan_env_batching(mshab, "gpu", None, None).num_envs == 252
+    # The CPU sim: one env per worker process, at most the usable CPUs.
+    plan = plan_env_batching(builtin, None, None, None)
+    assert plan.num_envs == 1 and 1 <= plan.workers <= 2
+    assert plan_env_batching(builtin, "cpu", 0, None).in_process
+    for backend, workers in (("cpu", None), ("cpu", 0), ("physx_cpu", 0), ("gpu", 2)):
         with pytest.raises(ValueError, match="num_envs=4 .* needs the GPU sim"):
-            check_env_batching(backend, workers, 4)
-    spec = rollout_spec_for_task(get_task("builtin_pick_cube"), sim_backend="cpu")
+            plan_env_batching(builtin, backend, workers, 4)
+    spec = rollout_spec_for_task(builtin, sim_backend="cpu")
     with pytest.raises(ValueError, match="num_envs=2 .*CPU sim holds one env per process"):
         collect(spec, tmp_path / "p.zarr", episodes=1, workers=0, num_envs=2, progress=False)
     assert not (tmp_path / "p.zarr").exists()
@@ -211,8 +236,6 @@ def test_env_batching_on_the_cpu_sim_is_refused_before_anything_is_made(tmp_path
         "1",
         "--num-envs",
         "2",
-        "--workers",
-        "0",
         "-o",
         str(tmp_path / "c.zarr"),
     )

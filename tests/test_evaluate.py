@@ -65,7 +65,8 @@ def test_env_observation_converts_to_the_dataset_frame(store: Path, run: Any) ->
     observation, converted for the policy, equals the dataset's centre-cropped, normalized
     frame exactly (RGB, PointMap, validity, state)."""
     from geohat_data.dataset import GeoHATDataset
-    from geohat_data.sources.sim.collector import make_env, rollout_spec_for_task
+    from geohat_data.sources.sim.collector import rollout_spec_for_task
+    from geohat_data.sources.sim.runtime import make_env
     from geohat_data.sources.sim.tasks import get_task
     from geohat_data.store.reader import open_store
     from geohat_data.training import load_policy
@@ -121,7 +122,7 @@ def test_env_observation_converts_to_the_dataset_frame(store: Path, run: Any) ->
 
 
 def test_evaluate_in_worker_processes_gives_the_same_episodes(run: Any) -> None:
-    """workers > 0: spawned processes, one env each, report through collector.worker_messages."""
+    """workers > 0: spawned processes, one env each, report through runtime.worker_messages."""
     from geohat_data.training import evaluate
 
     kw = {"episodes": 2, "runs": 1, "max_steps": 10, "progress": False}

@@ -17,8 +17,8 @@ from geohat_data.sources.sim import tasks as tasks_mod
 from geohat_data.sources.sim.mshab_env import (
     MSHABRequirementsError,
     check_mshab_requirements,
-    make_mshab_env,
     mshab_event_label_filter,
+    require_mshab,
 )
 from geohat_data.sources.sim.tasks import (
     PRIVILEGED_EXTRA_DIMS,
@@ -45,6 +45,7 @@ SET_TABLE = {
     "place_bowl": ("PlaceSubtaskTrain-v0", "place", "024_bowl", "mshab_sac"),
     "open_drawer": ("OpenSubtaskTrain-v0", "open", "kitchen_counter", "mshab_ppo"),
     "close_drawer": ("CloseSubtaskTrain-v0", "close", "kitchen_counter", "mshab_ppo"),
+    "close_fridge": ("CloseSubtaskTrain-v0", "close", "fridge", "mshab_ppo"),
 }
 # MS-HAB's per-object RL checkpoints (mshab/evaluate.py, POLICY_TYPE_TASK_SUBTASK_TO_TARG_IDS).
 YCB_TARGETS = [
@@ -108,7 +109,7 @@ def test_families_and_counts() -> None:
     for task in load_tasks().values():
         by_family.setdefault(task.family, []).append(task.name)
     assert {f: len(n) for f, n in by_family.items()} == {
-        "mshab_set_table": 7,
+        "mshab_set_table": 8,
         "mshab_tidy_house": 18,
         "mshab_prepare_groceries": 18,
         "builtin": 4,
@@ -135,7 +136,11 @@ def test_set_table_tasks(name: str) -> None:
     assert task.env_module == "mshab.envs"
     assert task.trajectories == 1000 and task.max_steps == 200 and task.truncate_at_success
     assert task.num_envs("gpu") == 252 and task.num_envs() == 252
-    assert task.episode_filter == {"type": "mshab_label", "accept": ACCEPT[subtask]}
+    accept = ACCEPT[subtask] + (
+        ["success_then_excessive_collisions"] if name == "close_fridge" else []
+    )
+    assert task.episode_filter == {"type": "mshab_label", "accept": accept}
+    assert "cam_dim" not in task.env_kwargs
     assert task.cameras == {"fetch_head": "head", "fetch_hand": "wrist"}
     assert task.zero_head_actions and task.embodiment == "fetch_mshab"
     kwargs = task.env_kwargs
@@ -391,13 +396,13 @@ def test_missing_tasks_path_folder_is_an_error(
 def test_task_added_as_a_file_on_geohat_tasks_path(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # A family file: close the fridge, with MS-HAB's own accept labels for it.
+    # A family file: close the drawer with a permissive label filter, under another name.
     family = _family(
         [
             {
-                "name": "close_fridge",
+                "name": "close_drawer_any_success",
                 "subtask": "close",
-                "target": "fridge",
+                "target": "kitchen_counter",
                 "episode_filter": {
                     "type": "mshab_label",
                     "accept": ["closed_success", "success_then_excessive_collisions"],
@@ -416,7 +421,7 @@ def test_task_added_as_a_file_on_geohat_tasks_path(
     monkeypatch.setenv(tasks_mod.TASKS_PATH_ENV, f"{tmp_path / 'a'}:{tmp_path / 'b'}")
 
     catalog = load_catalog()
-    fridge = catalog.get("close_fridge")
+    fridge = catalog.get("close_drawer_any_success")
     assert fridge.env_id == "CloseSubtaskTrain-v0" and fridge.expert_type == "mshab_ppo"
     assert fridge.family == "extra_set_table" and fridge.source == str(
         tmp_path / "a" / "extra_set_table.yaml"
@@ -430,12 +435,12 @@ def test_task_added_as_a_file_on_geohat_tasks_path(
     assert catalog.pools["set_table_doors"].members == ("open_fridge",)
     table = format_task_table(catalog.tasks, catalog.pools)
     assert (
-        "close_fridge" in table
+        "close_drawer_any_success" in table
         and "builtin_pick_cube_small" in table
         and "set_table_doors" in table
     )
     monkeypatch.delenv(tasks_mod.TASKS_PATH_ENV)
-    assert "close_fridge" not in load_tasks()
+    assert "close_drawer_any_success" not in load_tasks()
 
 
 # -------------------------------------------------------------------------------- paths
@@ -479,7 +484,7 @@ def test_requirements_without_anything(tmp_path: Path, no_network: None) -> None
     for key in ("mshab", "ycb", "replica_cad", "replica_cad_rearrange", "checkpoint"):
         assert key in keys, keys
     with pytest.raises(MSHABRequirementsError) as info:
-        make_mshab_env(task, asset_dir=assets, checkpoint_root=tmp_path / "ck")
+        require_mshab(task, asset_dir=assets, checkpoint_root=tmp_path / "ck")
     message = str(info.value)
     root = tmp_path / "ms"
     for command in (
@@ -492,7 +497,7 @@ def test_requirements_without_anything(tmp_path: Path, no_network: None) -> None
         f"--local-dir {tmp_path / 'ck'}",
     ):
         assert command in message, message
-    assert "cannot collect 'pick_apple'" in message and "Nothing was downloaded" in message
+    assert "cannot run 'pick_apple'" in message and "Nothing was downloaded" in message
     assert str(assets / "scene_datasets/replica_cad_dataset") in message
     assert message.index("download_asset ReplicaCAD -y") < message.index("ReplicaCADRearrange -y")
     assert not tmp_path.joinpath("ms").exists() and not tmp_path.joinpath("ck").exists()
@@ -578,5 +583,5 @@ def test_requirements_only_for_mshab_tasks() -> None:
 def test_event_label_filter() -> None:
     for name, (_, subtask, _, _) in SET_TABLE.items():
         f = mshab_event_label_filter(get_task(name))
-        assert f is not None and f.accept == tuple(ACCEPT[subtask])
+        assert f is not None and f.accept[: len(ACCEPT[subtask])] == tuple(ACCEPT[subtask])
         assert f.keep(ACCEPT[subtask][0]) and not f.keep("failure")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from geohat_data.cli_options import sim_scene_options
+from geohat_data.cli_options import mshab_run_options, sim_scene_options
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -261,6 +261,7 @@ def train_cmd(
 @click.option(
     "--allow-seen-seeds", is_flag=True, help="Evaluate even on seeds of training episodes."
 )
+@mshab_run_options()
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def evaluate_cmd(
     checkpoint: Path,
@@ -281,14 +282,37 @@ def evaluate_cmd(
     checkpoint_root: Path | None,
     json_out: Path | None,
     allow_seen_seeds: bool,
+    split: str | None,
+    allow_uneven_scenes: bool,
+    check: bool,
     no_progress: bool,
 ) -> None:
     """Roll a trained policy out in TASK's env on unseen seeds (predict 16 actions, execute 8)
-    and print the success rate, mean +- std over runs, as the paper reports it."""
+    and print the success rate, mean +- std over runs, as the paper reports it. MS-HAB tasks
+    run full 200-step episodes on MS-HAB's task plans (`--split val`: its held-out ones)."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
     from geohat_data.training.checkpoint import CheckpointError
-    from geohat_data.training.evaluate import EVAL_SEED_OFFSET, evaluate
+    from geohat_data.training.evaluate import EVAL_SEED_OFFSET, check_evaluation, evaluate
+
+    if check:
+        try:
+            plan = check_evaluation(
+                checkpoint,
+                task_name,
+                episodes=episodes * runs,
+                workers=workers,
+                num_envs=num_envs,
+                sim_backend=sim_backend,
+                asset_dir=asset_dir,
+                checkpoint_root=checkpoint_root,
+                split=split,
+                allow_uneven_scenes=allow_uneven_scenes,
+            )
+        except (ConfigError, ValueError) as exc:
+            _fail(str(exc))
+        click.echo(plan.format())
+        sys.exit(0 if plan.ok else 2)
 
     try:
         from geohat_data.sources.sim.mshab_env import MSHABRequirementsError
@@ -313,6 +337,8 @@ def evaluate_cmd(
             sim_backend=sim_backend,
             asset_dir=asset_dir,
             checkpoint_root=checkpoint_root,
+            split=split,
+            allow_uneven_scenes=allow_uneven_scenes,
             allow_seen_seeds=allow_seen_seeds,
             progress=not no_progress,
             json_out=json_out,

@@ -29,6 +29,7 @@ import multiprocessing as mp
 import os
 import time
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -62,6 +63,8 @@ class EpisodeResult:
     steps: int
     success_step: int | None
     video: str | None = None
+    # MS-HAB: the episode's build config, task plan, init config and spawn indices.
+    mshab: dict[str, Any] | None = None
 
 
 @dataclass
@@ -161,13 +164,22 @@ def run_policy_rollouts(
     on_predict: Callable[[float], None] | None = None,
 ) -> int:
     """Roll `policy` (a RunnablePolicy) out on every env of a (batched) env until `next_job`
-    returns None and all running episodes are done; returns the env steps taken."""
+    returns None and all running episodes are done; returns the env steps taken.
+
+    Built-in tasks end an episode at its first success and reset that env alone. MS-HAB tasks
+    (`spec.full_resets`) run synchronized `max_steps` episodes and reset the whole batch, as
+    MS-HAB's own evaluation does (its envs restore articulation state only on full resets); an
+    episode succeeds when its success flag was set at some step (MS-HAB's success_once) and
+    records the first such step."""
     import torch
 
-    from geohat_data.sources.sim.collector import _as_numpy_bool, reset_envs
+    from geohat_data.sources.sim.collector import make_planner
+    from geohat_data.sources.sim.runtime import batch_flags, num_envs_of, reset_envs
 
     spec = cfg.spec
-    num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+    num_envs = num_envs_of(env)
+    full = spec.full_resets
+    planner = make_planner(spec)
     converter = policy.make_converter(
         spec.cameras,
         state_terms=list(spec.state_terms),
@@ -181,30 +193,40 @@ def run_policy_rollouts(
     head = list(spec.head_action_dims)
 
     jobs: list[EvalJob | None] = [next_job() for _ in range(num_envs)]
-    active = [i for i in range(num_envs) if jobs[i] is not None]
-    if not active:
+    if all(j is None for j in jobs):
         return 0
     rngs: list[np.random.Generator | None] = [None] * num_envs
     frames: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+    first_success: list[int | None] = [None] * num_envs
+    origin: list[dict[str, Any] | None] = [None] * num_envs
     # One diffusion-noise generator per process; with a single env it is re-seeded per
     # episode, so an episode's rollout does not depend on which worker ran it.
     generator = torch.Generator(device=policy.device)
 
-    def start(ids: list[int]) -> None:
-        for i in ids:
+    def seeds_of(ids: list[int]) -> list[int | None]:
+        return [jobs[i].seed if jobs[i] is not None else None for i in ids]  # type: ignore[union-attr]
+
+    def reset(env_ids: list[int] | None) -> Any:
+        """Reset `env_ids` (None: all) and start the episodes of those with a job."""
+        ids = list(range(num_envs)) if env_ids is None else env_ids
+        seeds = seeds_of(ids)
+        options = planner.reset_options(env, seeds, env_ids) if planner is not None else None
+        obs = reset_envs(env, seeds, env_ids, options)
+        started = [i for i in ids if jobs[i] is not None]
+        for i in started:
             job = jobs[i]
             assert job is not None
             rngs[i] = np.random.default_rng([job.seed, _DEPTH_STREAM])
             frames[i] = []
-        if ids:
-            generator.manual_seed(int(jobs[ids[0]].seed) * 2 + _NOISE_STREAM)  # type: ignore[union-attr]
+            first_success[i] = None
+            origin[i] = planner.episode_meta(env, i) if planner is not None else None
+        if started:
+            generator.manual_seed(int(jobs[started[0]].seed) * 2 + _NOISE_STREAM)  # type: ignore[union-attr]
         policy.reset(env_ids=ids)
+        return obs
 
-    def seeds_of(ids: list[int]) -> list[int]:
-        return [int(jobs[i].seed) for i in ids]  # type: ignore[union-attr]
-
-    obs = reset_envs(env, [j.seed if j is not None else None for j in jobs])
-    start(active)
+    obs = reset(None)
+    active = [i for i in range(num_envs) if jobs[i] is not None]
     steps = np.zeros(num_envs, dtype=np.int64)
     total = 0
     scale, max_depth = converter.pointmap_scale, converter.max_depth_m
@@ -220,17 +242,25 @@ def run_policy_rollouts(
         if spec.zero_head_actions:
             actions[:, head] = 0.0
         obs, _, _, _, info = env.step(torch.from_numpy(actions) if num_envs > 1 else actions[0])
-        success = _as_numpy_bool(info["success"], num_envs)
+        success = batch_flags(info["success"], num_envs)
         steps[active] += 1
         total += len(active)
-        done = [i for i in active if success[i] or steps[i] >= cfg.max_steps]
+        for i in active:
+            if success[i] and first_success[i] is None:
+                first_success[i] = int(steps[i])
+        done = [
+            i
+            for i in active
+            if steps[i] >= cfg.max_steps or (not full and first_success[i] is not None)
+        ]
         for i in done:
             job = jobs[i]
             assert job is not None
+            ok = first_success[i] is not None
             video = None
             if job.video and cfg.video_dir:
                 frames[i].append(_video_frame(obs, i, spec.cameras, scale, max_depth))
-                tag = "success" if success[i] else "failure"
+                tag = "success" if ok else "failure"
                 path = Path(cfg.video_dir) / (
                     f"{spec.task}_run{job.run}_ep{job.index:03d}_seed{job.seed}_{tag}.mp4"
                 )
@@ -241,30 +271,43 @@ def run_policy_rollouts(
                     job.run,
                     job.index,
                     job.seed,
-                    bool(success[i]),
+                    ok,
                     int(steps[i]),
-                    int(steps[i]) if success[i] else None,
+                    first_success[i],
                     video,
+                    origin[i],
                 )
             )
         still = [i for i in active if i not in done]
+        for i in done:
+            jobs[i] = None
+            steps[i] = 0
+            frames[i] = []
+        if not done:
+            continue
+        if full:
+            if still:  # cannot happen: same start, same length
+                raise RuntimeError(f"envs {still} still running at a full reset")
+            jobs = [next_job() for _ in range(num_envs)]
+            if all(j is None for j in jobs):
+                break
+            obs = reset(None)
+            active = [i for i in range(num_envs) if jobs[i] is not None]
+            continue
         fresh = []
         for i in done:
             jobs[i] = next_job()
-            steps[i] = 0
-            frames[i] = []
             if jobs[i] is not None:
                 fresh.append(i)
         if fresh:
-            obs = reset_envs(env, seeds_of(fresh), fresh)
-            start(fresh)
+            obs = reset(fresh)
         active = still + fresh
     return total
 
 
 def _worker_main(cfg: _RolloutConfig, jobs: Any, results: Any) -> None:
     try:
-        from geohat_data.sources.sim.collector import limit_worker_threads, make_env
+        from geohat_data.sources.sim.runtime import limit_worker_threads, make_env
 
         limit_worker_threads()
         from geohat_data.training.checkpoint import load_policy
@@ -294,7 +337,7 @@ def _run_in_process(
     handle: Callable[[EpisodeResult], None],
     on_predict: Callable[[float], None],
 ) -> int:
-    from geohat_data.sources.sim.collector import make_env
+    from geohat_data.sources.sim.runtime import make_env
 
     env = make_env(cfg.spec, num_envs)
     pending = list(todo)
@@ -313,7 +356,7 @@ def _run_with_workers(
     handle: Callable[[EpisodeResult], None],
     on_predict: Callable[[float], None],
 ) -> None:
-    from geohat_data.sources.sim.collector import stop_workers, worker_messages
+    from geohat_data.sources.sim.runtime import stop_workers, worker_messages
 
     ctx = mp.get_context("spawn")
     jobs: Any = ctx.Queue()
@@ -380,6 +423,8 @@ def evaluate(
     sim_backend: str | None = None,
     asset_dir: str | Path | None = None,
     checkpoint_root: str | Path | None = None,
+    split: str | None = None,
+    allow_uneven_scenes: bool = False,
     allow_seen_seeds: bool = False,
     use_ema: bool = True,
     progress: bool = True,
@@ -395,17 +440,24 @@ def evaluate(
         save_videos: write MP4s of the first N episodes of run 0 into `video_dir`
             (default: `<checkpoint folder>/eval_videos`).
         max_steps: step limit per episode (default: the task's max_steps).
-        workers: CPU worker processes, one env each (default: min(cores, task's cpu num_envs,
-            episodes) on a CPU sim); 0 runs in this process over `num_envs` envs.
+        workers, num_envs: laid out as for `collect` (`runtime.plan_env_batching`): the GPU
+            sim runs one batch of `num_envs` in this process; the CPU sim one env per worker
+            (default: min(usable CPUs, the task's cpu num_envs, episodes)).
         device: policy device in this process (workers always use the CPU).
         sim_backend, asset_dir, checkpoint_root: as for `collect`; an MS-HAB task checks its
-            requirements first and raises MSHABRequirementsError with what is missing.
+            requirements first (not its expert checkpoint, which evaluation never loads) and
+            raises MSHABRequirementsError with what is missing.
+        split: MS-HAB task plans to evaluate on (default: the task's, train); `val` holds
+            MS-HAB's held-out episodes. MS-HAB episodes run all max_steps steps in full-batch
+            resets, as MS-HAB evaluates; success = success at some step.
+        allow_uneven_scenes: MS-HAB batch sizes that cover the scenes unevenly.
         allow_seen_seeds: evaluate even if a seed was used for a training episode.
         json_out: also write the report as JSON there.
     """
     from tqdm.auto import tqdm
 
-    from geohat_data.sources.sim.collector import check_env_batching, rollout_spec_for_task
+    from geohat_data.sources.sim.collector import rollout_spec_for_task
+    from geohat_data.sources.sim.runtime import plan_env_batching
     from geohat_data.sources.sim.tasks import get_task
     from geohat_data.training.checkpoint import load_policy
 
@@ -416,13 +468,17 @@ def evaluate(
         raise ValueError(f"depth_dropout is a fraction in [0, 1], got {depth_dropout}")
     if depth_noise_mm < 0:
         raise ValueError(f"depth_noise_mm must be >= 0, got {depth_noise_mm}")
-    spec_task = get_task(task) if isinstance(task, str) else task
+    spec_task = (get_task(task) if isinstance(task, str) else task).with_split(split)
     backend = sim_backend or spec_task.sim_backend
     if spec_task.kind == "mshab":
         from geohat_data.sources.sim.mshab_env import require_mshab
 
         require_mshab(
-            spec_task, asset_dir=asset_dir, checkpoint_root=checkpoint_root, sim_backend=backend
+            spec_task,
+            asset_dir=asset_dir,
+            checkpoint_root=checkpoint_root,
+            sim_backend=backend,
+            need_expert=False,
         )
     policy = load_policy(checkpoint, device=device, use_ema=use_ema)
     _check_task_fits(spec_task, policy)
@@ -461,10 +517,17 @@ def evaluate(
         for k, s in enumerate(run)
     ]
 
-    gpu_sim = backend in ("gpu", "physx_cuda")
-    if workers is None:
-        workers = 0 if gpu_sim else min(os.cpu_count() or 1, spec_task.num_envs("cpu"), len(todo))
-    check_env_batching(backend, workers, num_envs)
+    batch = plan_env_batching(spec_task, backend, workers, num_envs)
+    workers = min(batch.workers, len(todo))
+    n_envs = batch.num_envs
+    if spec.episode_planner and batch.in_process and n_envs > 1:
+        from geohat_data.sources.sim.mshab_env import fit_batch_to_scenes
+
+        n_envs, warning = fit_batch_to_scenes(
+            spec, n_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
+        )
+        if warning:
+            warnings.warn(warning, stacklevel=2)
     results: list[EpisodeResult] = []
     predict_s: list[float] = []
     bar = tqdm(
@@ -482,8 +545,7 @@ def evaluate(
 
     try:
         if workers <= 0:
-            n = num_envs or (spec_task.num_envs(backend) if gpu_sim else 1)
-            env_steps = _run_in_process(cfg, policy, n, todo, handle, predict_s.append)
+            env_steps = _run_in_process(cfg, policy, n_envs, todo, handle, predict_s.append)
         else:
             del policy  # each worker loads its own copy
             _run_with_workers(cfg, workers, todo, handle, predict_s.append)
@@ -518,3 +580,42 @@ def evaluate(
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(json_out).write_text(json.dumps(report.to_dict(), indent=2))
     return report
+
+
+def check_evaluation(
+    checkpoint: str | Path,
+    task: str | Any,
+    *,
+    episodes: int,
+    workers: int | None = None,
+    num_envs: int | None = None,
+    sim_backend: str | None = None,
+    asset_dir: str | Path | None = None,
+    checkpoint_root: str | Path | None = None,
+    split: str | None = None,
+    allow_uneven_scenes: bool = False,
+) -> Any:
+    """`evaluate --check`: the run's plan (`runtime.plan_run`, without the MS-HAB expert, which
+    evaluation never loads) plus whether the checkpoint fits the task (state, actions,
+    cameras). Nothing is built."""
+    from geohat_data.sources.sim.runtime import plan_run
+    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.training.checkpoint import CheckpointError, load_policy
+
+    spec_task = (get_task(task) if isinstance(task, str) else task).with_split(split)
+    plan = plan_run(
+        spec_task,
+        need_expert=False,
+        episodes=episodes,
+        workers=workers,
+        num_envs=num_envs,
+        sim_backend=sim_backend,
+        asset_dir=asset_dir,
+        checkpoint_root=checkpoint_root,
+        allow_uneven_scenes=allow_uneven_scenes,
+    )
+    try:
+        _check_task_fits(spec_task, load_policy(checkpoint, device="cpu"))
+    except (CheckpointError, ValueError) as exc:
+        plan.errors.append(f"checkpoint {checkpoint}: {exc}")
+    return plan

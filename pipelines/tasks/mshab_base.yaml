@@ -6,9 +6,10 @@
 # `subtask_defaults[<its subtask>]`, then the entry itself, merged key by key (mappings merge,
 # everything else is replaced).
 #
-# Facts from MS-HAB (github arth-shukla/mshab): mshab/utils/gen/gen_data.py (the generator:
-# 252 GPU envs, 200 steps, env kwargs, accepted event labels, 1000 trajectories, seed 2024),
-# mshab/envs/make.py (gym.make arguments and wrapper stack), mshab/evaluate.py (per-object
+# Facts from MS-HAB (github arth-shukla/mshab, main at commit 07602db; tests/test_mshab_vendor.py
+# checks them against that source): mshab/utils/gen/gen_data.py (the generator: 252 GPU envs,
+# 200 steps, env kwargs, accepted event labels, 1000 trajectories, seed 2024), mshab/envs/make.py
+# (EnvConfig defaults, gym.make arguments, wrapper stack), mshab/evaluate.py (per-object
 # checkpoint layout rl/{task}/{subtask}/{target}/{policy.pt,config.yml}). MS-HAB itself looks for
 # checkpoints in $MS_ASSET_DIR/data/mshab_checkpoints, then ./mshab_checkpoints.
 family: mshab_base
@@ -27,14 +28,16 @@ defaults:
     # EnvConfig defaults of mshab/envs/make.py (gen_data.py keeps them).
     render_mode: all
     shader_dir: minimal
-    # gen_data.py's env_kwargs. cam_dim (unverified): gen_data.py at commit 59f3556 passes 64;
-    # the paper and the released datasets have 128x128 images.
+    # gen_data.py's env_kwargs, exactly. There is no camera-size argument: MS-HAB main's envs
+    # pass every unknown key on to ManiSkill's BaseEnv.__init__, which rejects it (a `cam_dim`
+    # exists only on a side branch of MS-HAB); Fetch's cameras are 128x128 already, the size of
+    # the paper's and the released datasets' images. With one env per process the collector adds
+    # randomize_build_configs_per_env (see geohat_data/sources/sim/mshab_env.py).
     require_build_configs_repeated_equally_across_envs: false
     add_event_tracker_info: true
     robot_force_mult: 0.001
     robot_force_penalty_min: 0.2
     target_randomization: false
-    cam_dim: 128
   mshab:
     # task (set_table | tidy_house | prepare_groceries) is set by each family.
     split: train
@@ -49,6 +52,9 @@ defaults:
       stationary_head: true   # FetchActionWrapper keeps the head still
       continuous_task: true   # ignore_terminations: full max_steps episodes
   trajectories: 1000
+  # MS-HAB's episodes always run all 200 steps (its label filter judges whole episodes, and its
+  # envs restore articulation state only on full resets); the cut at the first success is made
+  # afterwards, when truncate_at_success is true.
   max_steps: 200
   truncate_at_success: true
   seed: 2024
@@ -56,6 +62,8 @@ defaults:
     # 12 + 12 + 7 = 31 dims, the paper's non-privileged proprio.
     terms: [qpos, qvel, tcp_pose_wrt_base]
     privileged_extras: []
+  # gpu: the most envs in one GPU batch (MS-HAB's 252 = 4 x 63 train scenes); the collector
+  # uses the largest multiple of the task plan's scene count up to it. cpu: one env per process.
   num_envs: {gpu: 252, cpu: 2}
   cameras: {fetch_head: head, fetch_hand: wrist}
   zero_head_actions: true
@@ -88,6 +96,7 @@ subtask_defaults:
   close:
     env_id: CloseSubtaskTrain-v0
     expert: *ppo
-    # gen_data.py: kitchen_counter [closed_success]; fridge also success_then_excessive_collisions.
+    # gen_data.py's SUBTASK_TO_EPISODE_LABELS: kitchen_counter [closed_success]; the fridge
+    # entry (close_fridge) also accepts success_then_excessive_collisions.
     episode_filter: {type: mshab_label, accept: [closed_success]}
 

@@ -1,25 +1,35 @@
 """Expert rollouts -> committed successful Episodes: vectorized, truncated at the first success,
 resumable, shardable.
 
-One rollout loop (`run_rollouts`) drives a batch of envs with a buffer per env and partial
-resets, so no env idles while others finish. On a GPU it runs once over a ManiSkill GPU-sim
-batch; on CPU, `collect` runs it in parallel single-env worker processes (one per core, spawned,
+One rollout loop (`run_rollouts`) drives a batch of envs with a buffer per env. Built-in scenes
+reset each env as soon as its episode ends (partial resets), so no env idles; MS-HAB tasks run
+every episode for all `max_steps` steps and reset the whole batch at once, as MS-HAB's generator
+does (its label filter judges whole episodes, and its envs honour chosen task plans and restore
+articulation state only on full resets). On a GPU the loop runs once over a ManiSkill GPU-sim
+batch; on CPU, `collect` runs it in spawned single-env worker processes (one per usable CPU,
 `LP_NUM_THREADS=1`) and writes what they return through the one EpisodeWriter.
 
 Seeds: attempt k of shard s uses seed `seed_start + s + k * num_shards`, so shards are disjoint.
 Every committed episode records its seed, and every failed attempt is recorded in the store's
 `collection` attribute, so a rerun after a crash, Ctrl-C or kill continues with the seeds not yet
-tried and never repeats one.
+tried and never repeats one. Where a seed does not identify the episode (MS-HAB: the scene comes
+with the env slot, the task plan and spawn with the reset options), an episode planner records
+the episode's identity too and the run never repeats an episode either.
+
+Recorded actions are the executed ones: the expert's action clipped to [-1, 1] (every Fetch
+controller clips its normalized input the same way, so execution is identical) with the head
+dims zeroed where the task says so (MS-HAB's FetchActionWrapper).
 """
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import os
 import queue
 import time
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,9 +38,17 @@ import numpy as np
 
 from geohat_data.embodiment import Embodiment
 from geohat_data.sources.sim.observe import FrameRecorder
-
-# Dimensions of the privileged extras MS-HAB (and the built-in scenes) put in obs["extra"].
-EXTRA_DIMS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3, "is_grasped": 1}
+from geohat_data.sources.sim.runtime import (
+    batch_flags,
+    limit_worker_threads,
+    make_env,
+    num_envs_of,
+    plan_env_batching,
+    reset_envs,
+    stop_workers,
+    worker_messages,
+)
+from geohat_data.sources.sim.tasks import PRIVILEGED_EXTRA_DIMS
 
 
 @dataclass(frozen=True)
@@ -47,17 +65,52 @@ class RolloutSpec:
     state_terms: tuple[str, ...] = ("qpos", "qvel", "tcp_pose_wrt_base")
     privileged_extras: tuple[str, ...] = ()
     max_steps: int = 200
-    # Built-in scenes stop at the first success; MS-HAB runs whole episodes so that its event
-    # label filter can judge them, and truncates afterwards.
-    stop_at_success: bool = True
+    # Keep steps 0..k, k = first success; an episode may then stop at its success unless the
+    # filter needs the whole episode (MS-HAB's labels) or the batch resets only as a whole.
+    truncate_at_success: bool = True
+    # Reset the whole batch at once, after every env ran max_steps (MS-HAB).
+    full_resets: bool = False
     zero_head_actions: bool = False
     head_action_dims: tuple[int, ...] = (8, 9)
     embodiment: str = "fetch_mshab"
     setup_modules: tuple[str, ...] = ("geohat_data.sources.sim.envs",)
     # "module:function(spec, num_envs) -> env"; MS-HAB tasks use mshab_env.make_collect_env.
-    env_factory: str = "geohat_data.sources.sim.collector:make_gym_env"
+    env_factory: str = "geohat_data.sources.sim.runtime:make_gym_env"
     env_factory_args: dict[str, Any] = field(default_factory=dict)
+    # "module:function(exclude) -> planner": chooses each reset's episode and records its
+    # identity (MS-HAB: mshab_env.make_episode_planner); "" for none.
+    episode_planner: str = ""
     episode_filter: dict[str, Any] = field(default_factory=lambda: {"type": "success"})
+    # The task's num_envs per sim backend and its declared backend (for plan_env_batching).
+    num_envs_table: dict[str, int] = field(default_factory=lambda: {"cpu": 2})
+    declared_backend: str = "auto"
+
+    @property
+    def sim_backend(self) -> str:
+        """The sim backend this spec runs ('auto' when it names none)."""
+        return str(
+            self.env_kwargs.get("sim_backend")
+            or self.env_factory_args.get("sim_backend")
+            or self.declared_backend
+        )
+
+    def num_envs(self, backend: str) -> int:
+        """The task's parallel envs for 'gpu' / 'cpu'."""
+        key = "cpu" if backend in ("cpu", "physx_cpu") else "gpu"
+        if key not in self.num_envs_table:
+            raise ValueError(
+                f"task '{self.task}' declares no num_envs for the {key} sim: pass --num-envs"
+            )
+        return int(self.num_envs_table[key])
+
+    @property
+    def stops_at_success(self) -> bool:
+        """Whether an episode ends at its first success (else it runs max_steps)."""
+        return (
+            self.truncate_at_success
+            and not self.full_resets
+            and self.episode_filter.get("type") != "mshab_label"
+        )
 
 
 @dataclass
@@ -65,33 +118,14 @@ class RolloutResult:
     """One finished attempt."""
 
     seed: int
-    success: bool
+    success: bool  # kept (passed the episode filter)
     steps: int
     success_step: int | None
     episode: Any = None  # Episode when kept
     reason: str = ""
-
-
-def make_gym_env(spec: RolloutSpec, num_envs: int = 1) -> Any:
-    """gym.make the task's env (importing the modules that register it first)."""
-    import importlib
-
-    import gymnasium as gym
-
-    for module in spec.setup_modules:
-        importlib.import_module(module)
-    kwargs = dict(spec.env_kwargs)
-    if num_envs > 1:
-        kwargs["num_envs"] = num_envs
-    return gym.make(spec.env_id, **kwargs)
-
-
-def make_env(spec: RolloutSpec, num_envs: int = 1) -> Any:
-    """The task's env, built by the factory its spec names."""
-    import importlib
-
-    module, _, func = spec.env_factory.partition(":")
-    return getattr(importlib.import_module(module), func)(spec, num_envs)
+    # The episode's identity where a planner records one (MS-HAB: [bci, tpi, ssi]).
+    key: tuple[int, ...] | None = None
+    scene: str | None = None
 
 
 def rollout_spec_for_task(
@@ -109,14 +143,16 @@ def rollout_spec_for_task(
     kwargs = dict(task.env_kwargs)
     if sim_backend:
         kwargs["sim_backend"] = sim_backend
-    factory, factory_args = "geohat_data.sources.sim.collector:make_gym_env", {}
+    factory, factory_args, planner = "geohat_data.sources.sim.runtime:make_gym_env", {}, ""
     if expert_checkpoint is not None:
         expert["checkpoint_path"] = str(expert_checkpoint)
     elif "checkpoint" in expert:
         paths = resolve_paths(task, asset_dir=asset_dir, checkpoint_root=checkpoint_root)
         expert["checkpoint_path"] = str(paths.checkpoint)
-    if task.kind == "mshab":
+    mshab = task.kind == "mshab"
+    if mshab:
         factory = "geohat_data.sources.sim.mshab_env:make_collect_env"
+        planner = "geohat_data.sources.sim.mshab_env:make_episode_planner"
         factory_args = {
             "task": task.to_dict(),
             "asset_dir": str(asset_dir) if asset_dir else None,
@@ -132,14 +168,17 @@ def rollout_spec_for_task(
         state_terms=tuple(task.state_terms),
         privileged_extras=tuple(task.privileged_extras),
         max_steps=task.max_steps,
-        # MS-HAB's label filter judges whole episodes; the cut at the first success comes after.
-        stop_at_success=task.episode_filter["type"] != "mshab_label",
+        truncate_at_success=task.truncate_at_success,
+        full_resets=mshab,
         zero_head_actions=task.zero_head_actions,
         embodiment=task.embodiment,
         setup_modules=(task.env_module,),
         env_factory=factory,
         env_factory_args=factory_args,
+        episode_planner=planner,
         episode_filter=dict(task.episode_filter),
+        num_envs_table=dict(task.spec["num_envs"]),
+        declared_backend=task.sim_backend,
     )
 
 
@@ -148,130 +187,97 @@ def spec_embodiment(spec: RolloutSpec) -> Embodiment:
     base = Embodiment.load(spec.embodiment)
     names = list(base.state_names)
     for term in spec.privileged_extras:
-        names.extend(f"{term}_{i}" for i in range(EXTRA_DIMS[term]))
+        names.extend(f"{term}_{i}" for i in range(PRIVILEGED_EXTRA_DIMS[term]))
     return base.with_state_names(names)
 
 
-def _as_numpy_bool(x: Any, n: int) -> np.ndarray:
+def make_planner(spec: RolloutSpec, exclude: Iterable[Any] = ()) -> Any:
+    """The spec's episode planner (None when it names none)."""
+    if not spec.episode_planner:
+        return None
+    module, _, func = spec.episode_planner.partition(":")
+    return getattr(importlib.import_module(module), func)(exclude)
+
+
+# ------------------------------------------------------------------------- step infos
+def _numpy_tree(x: Any) -> Any:
+    """A (nested) info dict with every leaf as numpy (one device-to-host copy per leaf)."""
+    if isinstance(x, Mapping):
+        return {k: _numpy_tree(v) for k, v in x.items()}
     if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.broadcast_to(np.asarray(x, dtype=bool).reshape(-1), (n,)).copy()
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
 
 
-def _info_row(info: Any, i: int) -> Any:
-    """Env i's entry of a batched info dict, as numpy."""
-    if isinstance(info, dict):
-        return {k: _info_row(v, i) for k, v in info.items()}
-    if hasattr(info, "detach"):
-        info = info.detach().cpu().numpy()
-    arr = np.asarray(info)
-    return arr[i] if arr.ndim and arr.shape[0] > i else arr
+def _row(tree: Any, i: int, n: int) -> Any:
+    """Env i's entry of a batched numpy info tree (leaves without an env axis are shared)."""
+    if isinstance(tree, dict):
+        return {k: _row(v, i, n) for k, v in tree.items()}
+    return tree[i] if tree.ndim and tree.shape[0] == n else tree
 
 
-def _stack_rows(rows: list[Any]) -> Any:
+def _stack(rows: list[Any]) -> Any:
     if rows and isinstance(rows[0], dict):
-        return {k: _stack_rows([r[k] for r in rows]) for k in rows[0]}
+        return {k: _stack([r[k] for r in rows]) for k in rows[0]}
     return np.stack(rows)
 
 
-def _episode_judge(
-    spec: RolloutSpec, env: Any
-) -> Callable[[list[bool], list[Any]], tuple[bool, str]] | None:
+class InfoHistory:
+    """The per-step info dicts of a batch, converted to numpy once per step, from which the
+    infos of env i's episode (its steps after the reset, as MS-HAB's recorder labels them) are
+    sliced when it ends."""
+
+    def __init__(self, num_envs: int) -> None:
+        self.num_envs = num_envs
+        self.steps: list[Any] = []
+        self.offset = 0  # global index of self.steps[0]
+        self.start = [0] * num_envs
+
+    def begin(self, env_ids: Iterable[int]) -> None:
+        """The envs `env_ids` start an episode at the next step."""
+        for i in env_ids:
+            self.start[int(i)] = self.offset + len(self.steps)
+
+    def append(self, info: Mapping[str, Any]) -> None:
+        self.steps.append(_numpy_tree(info))
+
+    def episode(self, i: int) -> Any:
+        """Env i's infos since its episode began: each leaf (T, ...)."""
+        rows = self.steps[self.start[i] - self.offset :]
+        return _stack([_row(step, i, self.num_envs) for step in rows])
+
+    def trim(self, active: Iterable[int]) -> None:
+        """Drop steps no running episode needs."""
+        keep_from = min((self.start[i] for i in active), default=self.offset + len(self.steps))
+        drop = keep_from - self.offset
+        if drop > 0:
+            del self.steps[:drop]
+            self.offset = keep_from
+
+
+def _label_judge(spec: RolloutSpec, env: Any) -> Callable[[np.ndarray, Any], tuple[bool, str]]:
     """MS-HAB's label filter as a function of one episode's success flags and infos."""
-    if spec.episode_filter.get("type") != "mshab_label":
-        return None
     from geohat_data.sources.sim.mshab_env import MSHABEventLabelFilter
 
     label_filter = MSHABEventLabelFilter(accept=tuple(spec.episode_filter["accept"]))
 
-    def judge(success: list[bool], infos: list[Any]) -> tuple[bool, str]:
-        # MS-HAB API (unverified): task_cfgs of the unwrapped subtask env.
-        return label_filter(env.unwrapped.task_cfgs, np.array(success), _stack_rows(infos))
+    def judge(success: np.ndarray, infos: Any) -> tuple[bool, str]:
+        return label_filter(env.unwrapped.task_cfgs, success, infos)
 
     return judge
 
 
-def reset_envs(env: Any, seeds: list[int | None], env_ids: list[int] | None = None) -> Any:
-    """Reset a (batched) env and return the observation: `env_ids` (all envs when None), one
-    seed each. ManiSkill resets a batch subset through options["env_idx"]; a single env takes a
-    plain seed. Envs without a seed (no more work) get seed 0 and are ignored by the caller."""
-    import torch
-
-    if int(getattr(env.unwrapped, "num_envs", 1)) == 1:
-        obs, _ = env.reset(seed=seeds[0])
-    elif env_ids is None:
-        obs, _ = env.reset(seed=[s if s is not None else 0 for s in seeds])
-    else:
-        obs, _ = env.reset(seed=list(seeds), options={"env_idx": torch.tensor(env_ids)})
-    return obs
-
-
-def worker_messages(results: Any, procs: list[Any], what: str) -> Iterator[tuple[str, Any]]:
-    """(kind, payload) of every message spawned workers put on `results` as (kind, pid,
-    payload), until each has sent "exit"; a worker's "error" is raised here, and so is the
-    silence of workers that all died without a word."""
-    alive = len(procs)
-    while alive:
-        try:
-            kind, pid, payload = results.get(timeout=5.0)
-        except queue.Empty:
-            if not any(p.is_alive() for p in procs):
-                raise RuntimeError(f"all {what} workers died without reporting") from None
-            continue
-        if kind == "error":
-            raise RuntimeError(f"{what} worker {pid} failed:\n{payload}")
-        if kind == "exit":
-            alive -= 1
-        else:
-            yield kind, payload
-
-
-def stop_workers(procs: list[Any], timeout_s: float = 10.0) -> None:
-    """Join the workers within `timeout_s` in all; terminate the ones still running."""
-    deadline = time.time() + timeout_s
-    for p in procs:
-        p.join(timeout=max(0.0, deadline - time.time()))
-        if p.is_alive():
-            p.terminate()
-
-
-GPU_SIM_BACKENDS = ("gpu", "physx_cuda", "cuda")
-
-
-def spec_sim_backend(spec: RolloutSpec) -> str:
-    """The ManiSkill sim backend a spec asks for ('auto' when it names none)."""
-    return str(
-        spec.env_kwargs.get("sim_backend") or spec.env_factory_args.get("sim_backend") or "auto"
-    )
-
-
-def check_env_batching(backend: str, workers: int, num_envs: int | None) -> None:
-    """Refuse a batch of envs in one process where ManiSkill cannot run one: its CPU sim holds
-    one env per process, so batching needs the GPU sim and workers == 0. 'auto' counts as the
-    GPU sim only when CUDA is there."""
-    if num_envs is None or num_envs <= 1:
-        return
-    gpu = backend in GPU_SIM_BACKENDS
-    if backend == "auto":
-        import torch
-
-        gpu = torch.cuda.is_available()
-    if not gpu or workers > 0:
-        raise ValueError(
-            f"num_envs={num_envs} (--num-envs) batches envs in one process, which needs the GPU "
-            "sim (--sim-backend gpu) and workers=0 (--workers 0); ManiSkill's CPU sim holds one "
-            f"env per process (sim backend here: {backend!r}, workers={workers}): use "
-            "workers=N (--workers N) instead"
-        )
-
-
-def limit_worker_threads() -> None:
-    """One thread per worker process (torch, OpenMP, lavapipe): the workers fill the cores."""
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
+# ---------------------------------------------------------------------------- rollouts
+def executed_actions(raw: Any, spec: RolloutSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(executed (N, A) float32, clipped values per env (N,)): the expert's actions clipped to
+    [-1, 1] as every Fetch controller clips them, head dims zeroed where the task says so (what
+    MS-HAB's FetchActionWrapper with stationary_head does). This is what the env executes and
+    what is recorded."""
+    raw = np.asarray(raw, dtype=np.float32)
+    executed = np.clip(raw, -1.0, 1.0)
+    if spec.zero_head_actions:
+        executed[:, list(spec.head_action_dims)] = 0.0
+    return executed, np.sum(executed != raw, axis=1)
 
 
 def run_rollouts(
@@ -280,93 +286,142 @@ def run_rollouts(
     spec: RolloutSpec,
     next_seed: Callable[[], int | None],
     emit: Callable[[RolloutResult], None],
+    planner: Any = None,
 ) -> int:
     """Roll out episodes on every env of a (batched) env until `next_seed` returns None and all
-    running episodes are done. Returns the number of env steps taken."""
+    running episodes are done. `planner` (see `make_planner`) chooses each reset's episodes and
+    says where they came from. Returns the number of env steps taken (of envs with work)."""
     import torch
 
-    num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+    num_envs = num_envs_of(env)
     recorder = FrameRecorder(
         num_envs, spec.cameras, list(spec.state_terms), list(spec.privileged_extras)
     )
+    filter_type = spec.episode_filter.get("type", "success")
+    judge = _label_judge(spec, env) if filter_type == "mshab_label" else None
+    history = InfoHistory(num_envs) if judge is not None else None
+    full = spec.full_resets and num_envs > 1
     seeds: list[int | None] = [next_seed() for _ in range(num_envs)]
-    active = [i for i in range(num_envs) if seeds[i] is not None]
-    if not active:
-        return 0
-    obs = reset_envs(env, seeds)
-    expert.reset(env, obs, np.array(active))
-    recorder.observe(obs, active)
     steps = np.zeros(num_envs, dtype=np.int64)
     clipped_count = np.zeros(num_envs, dtype=np.int64)
+    origin: list[dict[str, Any] | None] = [None] * num_envs
+
+    def reset(env_ids: list[int] | None) -> Any:
+        """Reset `env_ids` (None: all) with their seeds; start recording those with work."""
+        ids = list(range(num_envs)) if env_ids is None else env_ids
+        ids_seeds = [seeds[i] for i in ids]
+        options = planner.reset_options(env, ids_seeds, env_ids) if planner is not None else None
+        obs = reset_envs(env, ids_seeds, env_ids, options)
+        expert.reset(env, obs, np.array(ids))
+        fresh = [i for i in ids if seeds[i] is not None]
+        recorder.observe(obs, fresh)
+        if history is not None:
+            history.begin(fresh)
+        for i in fresh:
+            origin[i] = planner.episode_meta(env, i) if planner is not None else None
+        return obs
+
+    def finish(i: int) -> RolloutResult:
+        """Judge env i's finished episode and turn it into a result."""
+        k = recorder.first_success(i)
+        label = None
+        if judge is not None:
+            success = np.array(recorder.buffers[i].success, dtype=bool)
+            keep, label = judge(success, history.episode(i))  # type: ignore[union-attr]
+            reason = "" if keep else f"MS-HAB label '{label}' not accepted"
+        elif filter_type == "none":
+            keep, reason = True, ""
+        else:
+            keep = k is not None
+            reason = "" if keep else f"no success within {spec.max_steps} steps"
+        last = k if (k is not None and spec.truncate_at_success) else int(steps[i]) - 1
+        meta: dict[str, Any] = {
+            "seed": int(seeds[i]),  # type: ignore[arg-type]
+            "attempt_steps": int(steps[i]),
+            "success_step": k,
+            "truncated_at_success": bool(k is not None and spec.truncate_at_success),
+            "actions_clipped": int(clipped_count[i]),
+        }
+        if label is not None:
+            meta["mshab_label"] = label
+        key = scene = None
+        if origin[i] is not None:
+            meta["mshab"] = origin[i]
+            key = (
+                origin[i]["build_config_idx"],
+                origin[i]["task_plan_idx"],
+                origin[i]["spawn_selection_idx"],
+            )
+            scene = origin[i].get("build_config_name")
+        episode = recorder.finish(i, last, meta) if keep else None
+        return RolloutResult(int(seeds[i]), keep, int(steps[i]), k, episode, reason, key, scene)  # type: ignore[arg-type]
+
+    if all(s is None for s in seeds):
+        return 0
+    obs = reset(None)
+    active = [i for i in range(num_envs) if seeds[i] is not None]
     total_steps = 0
-    head = list(spec.head_action_dims)
-    judge = _episode_judge(spec, env)
-    infos: list[list[Any]] = [[] for _ in range(num_envs)]
+    stop_early = spec.stops_at_success
     while active:
         raw = np.asarray(expert.act(env, obs), dtype=np.float32).reshape(num_envs, -1)
-        executed = np.clip(raw, -1.0, 1.0)
-        if spec.zero_head_actions:
-            executed[:, head] = 0.0
-        clipped_count += np.sum(executed != raw, axis=1)
+        executed, clipped = executed_actions(raw, spec)
+        clipped_count += clipped
         obs, _, _, _, info = env.step(torch.from_numpy(executed) if num_envs > 1 else executed[0])
-        success = _as_numpy_bool(info["success"], num_envs)
+        success = batch_flags(info["success"], num_envs)
         recorder.act(executed, success, active)
-        if judge is not None:
-            for i in active:
-                infos[i].append(_info_row(info, i))
+        if history is not None:
+            history.append(info)
         steps[active] += 1
         total_steps += len(active)
-        done = []
-        for i in active:
-            k = recorder.first_success(i)
-            if (k is not None and spec.stop_at_success) or steps[i] >= spec.max_steps:
-                keep, reason = (
-                    k is not None,
-                    "" if k is not None else f"no success within {spec.max_steps} steps",
-                )
-                meta = {
-                    "seed": int(seeds[i]),
-                    "attempt_steps": int(steps[i]),
-                    "success_step": k,
-                    "truncated_at_success": k is not None,
-                    "actions_clipped": int(clipped_count[i]),
-                }
-                if judge is not None:
-                    accepted, label = judge(recorder.buffers[i].success, infos[i])
-                    meta["mshab_label"] = label
-                    keep = keep and accepted
-                    reason = reason or ("" if accepted else f"MS-HAB label '{label}' not accepted")
-                    infos[i] = []
-                episode = recorder.finish(i, k, meta) if keep else None
-                emit(RolloutResult(int(seeds[i]), keep, int(steps[i]), k, episode, reason))
-                done.append(i)
+        done = [
+            i
+            for i in active
+            if steps[i] >= spec.max_steps or (stop_early and recorder.first_success(i) is not None)
+        ]
+        for i in done:
+            emit(finish(i))
         still = [i for i in active if i not in done]
-        recorder.observe(obs, still) if still else None
-        if done:
-            recorder.clear(done)
-            fresh = []
-            for i in done:
-                seeds[i] = next_seed()
-                if seeds[i] is not None:
-                    fresh.append(i)
-                steps[i] = 0
-                clipped_count[i] = 0
-            if fresh:
-                obs = reset_envs(env, [seeds[i] for i in fresh], fresh)
-                expert.reset(env, obs, np.array(fresh))
-                recorder.observe(obs, fresh)
-            active = still + fresh
+        if still:
+            recorder.observe(obs, still)
+        if not done:
+            continue
+        recorder.clear(done)
+        if full:
+            if still:  # cannot happen: same start, same length
+                raise RuntimeError(f"envs {still} still running at a full reset")
+            steps[:] = 0
+            clipped_count[:] = 0
+            seeds = [next_seed() for _ in range(num_envs)]
+            if history is not None:
+                history.steps, history.offset = [], 0
+            if all(s is None for s in seeds):
+                break
+            obs = reset(None)
+            active = [i for i in range(num_envs) if seeds[i] is not None]
+            continue
+        fresh = []
+        for i in done:
+            seeds[i] = next_seed()
+            steps[i] = 0
+            clipped_count[i] = 0
+            if seeds[i] is not None:
+                fresh.append(i)
+        if fresh:
+            obs = reset(fresh)
+        active = still + fresh
+        if history is not None:
+            history.trim(active)
     return total_steps
 
 
 # ------------------------------------------------------------------------ worker processes
-def _worker_main(spec: RolloutSpec, tasks: Any, results: Any) -> None:
+def _worker_main(spec: RolloutSpec, exclude: list[Any], tasks: Any, results: Any) -> None:
     try:
         limit_worker_threads()
         from geohat_data.sources.sim.experts import make_expert
 
         env = make_env(spec)
-        expert = make_expert(spec.expert)
+        expert = make_expert(spec.expert, device=str(env.unwrapped.device))
         results.put(("ready", os.getpid(), expert.describe()))
         control_hz = getattr(env.unwrapped, "control_freq", None)
 
@@ -378,7 +433,7 @@ def _worker_main(spec: RolloutSpec, tasks: Any, results: Any) -> None:
                 result.episode.meta["control_freq_hz"] = control_hz
             results.put(("result", os.getpid(), result))
 
-        run_rollouts(env, expert, spec, next_seed, emit)
+        run_rollouts(env, expert, spec, next_seed, emit, make_planner(spec, exclude))
         env.close()
         results.put(("exit", os.getpid(), None))
     except BaseException:  # report everything, even KeyboardInterrupt, then die
@@ -398,7 +453,13 @@ class CollectReport:
     wall_s: float = 0.0
     # Successful episodes handed to the writer (committed or about to be).
     accepted: int = 0
+    # Finished episodes dropped because another worker had already done the same one.
+    duplicates: int = 0
     expert: dict[str, Any] = field(default_factory=dict)
+    layout: str = ""
+    # Committed episodes per scene (MS-HAB build config name), the whole store.
+    episodes_per_scene: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def success_rate(self) -> float | None:
@@ -407,11 +468,20 @@ class CollectReport:
     def summary(self) -> str:
         rate = f"{100 * self.success_rate:.1f} %" if self.success_rate is not None else "-"
         sps = self.env_steps / self.wall_s if self.wall_s else 0.0
-        return (
+        text = (
             f"{self.path}: {self.committed}/{self.wanted} episodes ({self.added} new); "
             f"this run {self.attempts} attempts, expert success rate {rate}, "
             f"{self.env_steps} env steps at {sps:.1f} steps/s"
         )
+        if self.duplicates:
+            text += f"; {self.duplicates} duplicate episode(s) dropped"
+        if self.episodes_per_scene:
+            counts = sorted(self.episodes_per_scene.values())
+            text += (
+                f"\n  episodes per scene ({len(counts)} scenes): min {counts[0]}, "
+                f"median {counts[len(counts) // 2]}, max {counts[-1]}"
+            )
+        return text
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "success_rate": self.success_rate}
@@ -472,30 +542,55 @@ def _seed_iter(seed_start: int, shard: int, num_shards: int, done: set[int]) -> 
         k += 1
 
 
+def _episode_key(meta: Mapping[str, Any]) -> tuple[int, ...] | None:
+    """The identity a planner recorded in an episode's metadata (MS-HAB provenance)."""
+    m = meta.get("mshab")
+    if not isinstance(m, Mapping):
+        return None
+    try:
+        return (int(m["build_config_idx"]), int(m["task_plan_idx"]), int(m["spawn_selection_idx"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def collect(
     spec: RolloutSpec,
     out: str | Path,
     *,
     episodes: int,
-    workers: int = 2,
-    num_envs: int = 1,
+    workers: int | None = None,
+    num_envs: int | None = None,
     seed_start: int = 0,
     shard: int = 0,
     num_shards: int = 1,
     max_attempts: int | None = None,
+    allow_uneven_scenes: bool = False,
     progress: bool = True,
 ) -> CollectReport:
     """Collect until `out` holds `episodes` successful episodes of `spec.task`.
 
-    workers > 0: that many spawned single-env processes; workers == 0: in this process over a
-    batch of `num_envs` envs (the GPU path). Resumes an existing store."""
+    `workers` / `num_envs` are laid out by `runtime.plan_env_batching` (GPU sim: one batch in
+    this process; CPU sim: one env per spawned worker). MS-HAB batches default to a multiple
+    of the task plan's scene count and refuse an uneven one unless `allow_uneven_scenes`.
+    Resumes an existing store."""
     from tqdm import tqdm
 
     from geohat_data.store.writer import EpisodeWriter
 
     if not 0 <= shard < num_shards:
         raise ValueError(f"--shard {shard} must be in 0..{num_shards - 1}")
-    check_env_batching(spec_sim_backend(spec), workers, num_envs)
+    batch = plan_env_batching(spec, None, workers, num_envs)
+    report = CollectReport(path=str(out), wanted=episodes)
+    if spec.episode_planner and batch.in_process and batch.num_envs > 1:
+        from geohat_data.sources.sim.mshab_env import fit_batch_to_scenes
+
+        n, warning = fit_batch_to_scenes(
+            spec, batch.num_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
+        )
+        batch = type(batch)(batch.backend, 0, n)
+        if warning:
+            report.warnings.append(warning)
+    report.layout = batch.describe()
     embodiment = spec_embodiment(spec)
     camera_sizes = {name: {"height": 128, "width": 128} for name in spec.cameras.values()}
     record = {
@@ -507,7 +602,6 @@ def collect(
         "num_shards": num_shards,
         "max_steps": spec.max_steps,
     }
-    report = CollectReport(path=str(out), wanted=episodes)
     t_start = time.perf_counter()
     with EpisodeWriter(
         out, embodiment=embodiment, cameras=camera_sizes, task=spec.task, source="sim"
@@ -521,11 +615,21 @@ def collect(
                         f"{record[key]!r}; rerun with the same value or write to a new store"
                     )
         failed: list[int] = list((prior or {}).get("failed_seeds", []))
+        failed_keys: list[list[int]] = [list(k) for k in (prior or {}).get("failed_episodes", [])]
         history = {
             "attempts": int((prior or {}).get("attempts", 0)),
             "failures": int((prior or {}).get("failures", 0)),
+            "duplicates": int((prior or {}).get("duplicates", 0)),
         }
-        done = {int(m["seed"]) for m in writer.episode_meta() if "seed" in m} | set(failed)
+        metas = writer.episode_meta()
+        done = {int(m["seed"]) for m in metas if "seed" in m} | set(failed)
+        seen_keys = {k for k in map(_episode_key, metas) if k is not None}
+        seen_keys |= {tuple(k) for k in failed_keys}
+        per_scene: dict[str, int] = {}
+        for m in metas:
+            scene = (m.get("mshab") or {}).get("build_config_name")
+            if scene is not None:
+                per_scene[scene] = per_scene.get(scene, 0) + 1
         seeds = _seed_iter(seed_start, shard, num_shards, done)
         report.committed = writer.num_episodes
         bar = tqdm(
@@ -543,6 +647,15 @@ def collect(
             report.attempts += 1
             history["attempts"] += 1
             report.env_steps += result.steps
+            if result.key is not None and result.key in seen_keys:
+                # Two single-env workers drew the same episode: keep the first only.
+                report.duplicates += 1
+                history["duplicates"] += 1
+                failed.append(result.seed)
+                committer.put((None, {**record, "failed_seeds": list(failed), **history}))
+                return
+            if result.key is not None:
+                seen_keys.add(result.key)
             keep = result.success and report.accepted < episodes
             if keep:
                 report.accepted += 1
@@ -550,11 +663,18 @@ def collect(
                 report.failures += 1
                 history["failures"] += 1
                 failed.append(result.seed)
-            progress = {**record, "failed_seeds": list(failed), **history}
-            committer.put((result if keep else None, progress))
+                if result.key is not None:
+                    failed_keys.append(list(result.key))
+            progress_record = {
+                **record,
+                "failed_seeds": list(failed),
+                "failed_episodes": list(failed_keys),
+                **history,
+            }
+            committer.put((result if keep else None, progress_record))
 
         def commit(job: tuple[RolloutResult | None, dict[str, Any]]) -> None:
-            result, progress = job
+            result, progress_record = job
             if result is not None:
                 ep = result.episode
                 ep.meta.update(
@@ -571,11 +691,21 @@ def collect(
                 writer.append(ep)
                 report.committed += 1
                 report.added += 1
+                if result.scene is not None:
+                    per_scene[result.scene] = per_scene.get(result.scene, 0) + 1
                 bar.update(1)
-            writer.set_attr("collection", {**progress, "expert_description": report.expert})
+            writer.set_attr(
+                "collection",
+                {
+                    **progress_record,
+                    "expert_description": report.expert,
+                    "layout": report.layout,
+                    **({"episodes_per_scene": dict(per_scene)} if per_scene else {}),
+                },
+            )
             elapsed = time.perf_counter() - t_start
-            attempts = progress["attempts"] - history_start
-            failures = progress["failures"] - failures_start
+            attempts = progress_record["attempts"] - history_start
+            failures = progress_record["failures"] - failures_start
             bar.set_postfix(
                 attempts=attempts,
                 success=f"{100 * (attempts - failures) / max(attempts, 1):.0f}%",
@@ -589,18 +719,19 @@ def collect(
 
         history_start, failures_start = history["attempts"], history["failures"]
         report.accepted = report.committed
+        exclude = [list(k) for k in seen_keys]
         # Compression and the zarr writes of one episode overlap the rollouts of the next.
         committer = _CommitThread(commit)
         try:
             if report.committed >= episodes:
                 pass
-            elif workers <= 0:
+            elif batch.in_process:
                 report.expert = _collect_in_process(
-                    spec, num_envs, seeds, account, want_more, report
+                    spec, batch.num_envs, seeds, account, want_more, report, exclude
                 )
             else:
                 report.expert = _collect_with_workers(
-                    spec, workers, seeds, account, want_more, report
+                    spec, batch.workers, seeds, account, want_more, report, exclude
                 )
         finally:
             # Finished episodes are committed even on Ctrl-C; only a kill loses them (they were
@@ -610,14 +741,24 @@ def collect(
             finally:
                 bar.close()
             report.wall_s = time.perf_counter() - t_start
+            report.episodes_per_scene = dict(per_scene)
     return report
 
 
-def _collect_in_process(spec, num_envs, seeds, handle, want_more, report) -> dict[str, Any]:
+def _collect_in_process(
+    spec: RolloutSpec,
+    num_envs: int,
+    seeds: Iterator[int],
+    handle: Callable[[RolloutResult], None],
+    want_more: Callable[[], bool],
+    report: CollectReport,
+    exclude: list[Any],
+) -> dict[str, Any]:
     from geohat_data.sources.sim.experts import make_expert
 
     env = make_env(spec, num_envs)
-    expert = make_expert(spec.expert)
+    # The expert runs where the sim's tensors are (the GPU for the GPU sim).
+    expert = make_expert(spec.expert, device=str(env.unwrapped.device))
     report.expert = expert.describe()
     in_flight = 0
 
@@ -637,18 +778,26 @@ def _collect_in_process(spec, num_envs, seeds, handle, want_more, report) -> dic
         handle(result)
 
     try:
-        run_rollouts(env, expert, spec, next_seed, on_result)
+        run_rollouts(env, expert, spec, next_seed, on_result, make_planner(spec, exclude))
     finally:
         env.close()
     return report.expert
 
 
-def _collect_with_workers(spec, workers, seeds, handle, want_more, report) -> dict[str, Any]:
+def _collect_with_workers(
+    spec: RolloutSpec,
+    workers: int,
+    seeds: Iterator[int],
+    handle: Callable[[RolloutResult], None],
+    want_more: Callable[[], bool],
+    report: CollectReport,
+    exclude: list[Any],
+) -> dict[str, Any]:
     ctx = mp.get_context("spawn")
     tasks: Any = ctx.Queue()
     results: Any = ctx.Queue()
     procs = [
-        ctx.Process(target=_worker_main, args=(spec, tasks, results), daemon=True)
+        ctx.Process(target=_worker_main, args=(spec, exclude, tasks, results), daemon=True)
         for _ in range(workers)
     ]
     for p in procs:

@@ -39,7 +39,9 @@ def state_from_obs(obs: dict[str, Any], terms: list[str], extras: list[str]) -> 
                 x = x[..., FETCH_VIRTUAL_JOINTS:]
         else:
             if term not in obs.get("extra", {}):
-                raise KeyError(f"observation has no extra/{term} (has: {sorted(obs.get('extra', {}))})")
+                raise KeyError(
+                    f"observation has no extra/{term} (has: {sorted(obs.get('extra', {}))})"
+                )
             x = _np(obs["extra"][term])
         parts.append(x.reshape(x.shape[0], -1).astype(np.float32))
     return np.concatenate(parts, axis=1)
@@ -103,7 +105,11 @@ class FrameRecorder:
         for uid in self.cameras:
             if uid not in sensors:
                 raise KeyError(f"observation has no sensor_data/{uid} (has: {sorted(sensors)})")
-            images[uid] = (_np(sensors[uid]["rgb"]), _np(sensors[uid]["depth"]), _np(params[uid]["intrinsic_cv"]))
+            images[uid] = (
+                _np(sensors[uid]["rgb"]),
+                _np(sensors[uid]["depth"]),
+                _np(params[uid]["intrinsic_cv"]),
+            )
         for i in env_ids:
             i = int(i)
             buf = self.buffers[i]
@@ -111,10 +117,14 @@ class FrameRecorder:
             for uid, name in self.cameras.items():
                 rgb, depth, K = images[uid]
                 buf.rgb.setdefault(name, []).append(rgb[i])
-                buf.depth.setdefault(name, []).append(depth[i, ..., 0] if depth.ndim == 4 else depth[i])
+                buf.depth.setdefault(name, []).append(
+                    depth[i, ..., 0] if depth.ndim == 4 else depth[i]
+                )
                 buf.K.setdefault(name, []).append(K[i])
 
-    def act(self, actions: np.ndarray, success: np.ndarray, env_ids: np.ndarray | list[int]) -> None:
+    def act(
+        self, actions: np.ndarray, success: np.ndarray, env_ids: np.ndarray | list[int]
+    ) -> None:
         """Record the executed action t and whether the step it led to succeeded."""
         for i in env_ids:
             i = int(i)

@@ -152,6 +152,15 @@ class TaskSpec:
             base.pop("expert", None)
         return TaskSpec.from_dict(deep_merge(base, changes), self.source)
 
+    def with_split(self, split: str | None) -> TaskSpec:
+        """The task on MS-HAB's `split` task plans ('train' / 'val'); itself for None. Built-in
+        tasks have no splits (ValueError)."""
+        if split is None:
+            return self
+        if self.kind != "mshab":
+            raise ValueError(f"--split applies to MS-HAB tasks; '{self.name}' is {self.kind}")
+        return self.replace(mshab={"split": split})
+
     def to_dict(self) -> dict[str, Any]:
         """A deep copy of the merged task (JSON-serializable)."""
         return copy.deepcopy(self.spec)

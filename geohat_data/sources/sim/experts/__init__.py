@@ -19,10 +19,13 @@ EXPERT_FACTORIES = {
 }
 
 
-def make_expert(spec: dict[str, Any]) -> Expert:
-    """Build the expert a task declares (`spec["type"]` picks the factory)."""
+def make_expert(spec: dict[str, Any], *, device: str | None = None) -> Expert:
+    """Build the expert a task declares (`spec["type"]` picks the factory). `device` (the sim's,
+    e.g. "cuda:0" for the GPU sim) is where networks run; factories without one ignore it."""
     kind = spec.get("type")
     if kind not in EXPERT_FACTORIES:
         raise ValueError(f"unknown expert type '{kind}' (known: {sorted(EXPERT_FACTORIES)})")
     module, _, func = EXPERT_FACTORIES[kind].partition(":")
+    if device is not None and "device" not in spec:
+        spec = {**spec, "device": device}
     return getattr(import_module(module), func)(spec)

@@ -175,12 +175,11 @@ class PPOAgent(nn.Module):
 
 
 # ----------------------------------------------------------------------------------- SAC
-def _conv_padding(padding: Any, kernel: int) -> int:
-    if padding == "valid":
-        return 0
-    if padding == "same":
-        # (unverified against MS-HAB) symmetric k // 2 padding for odd kernels.
-        return kernel // 2
+def _conv_padding(padding: Any, kernel: int) -> int | str:
+    """`cnn_padding` as MS-HAB's SharedCNN hands it to nn.Conv2d (mshab/agents/sac/modules.py,
+    07602db): torch's own 'valid' / 'same' (torch refuses 'same' with stride > 1) or an int."""
+    if padding in ("valid", "same"):
+        return str(padding)
     if isinstance(padding, int) and not isinstance(padding, bool):
         return padding
     raise MSHABCheckpointError(f"cnn_padding {padding!r}: expected 'valid', 'same' or an int")
@@ -293,7 +292,8 @@ def _mlp(
     for h in hidden:
         layers.append(nn.Linear(d, int(h)))
         if dropout:
-            # (unverified against MS-HAB) DroQ order: Linear, Dropout, LayerNorm, ReLU.
+            # MS-HAB's critic MLP order (mshab/agents/sac/modules.py, 07602db): Linear, Dropout,
+            # LayerNorm, ReLU.
             layers.append(nn.Dropout(float(dropout)))
         if layer_norm:
             layers.append(nn.LayerNorm(int(h)))
