@@ -964,6 +964,7 @@ def test_evaluate_on_mshab_env_runs_synchronized_full_episodes(
     kw = {"episodes": 2, "runs": 1, "workers": 0, "sim_backend": "cpu", "progress": False}
     report = evaluate(trained.checkpoint, task, split="val", **kw)
     assert [r.steps for r in report.results] == [12, 12]
+    assert report.split == "val" and "on MS-HAB's val task plans" in report.summary()
     keys = {
         (r.mshab["build_config_idx"], r.mshab["task_plan_idx"], r.mshab["spawn_selection_idx"])
         for r in report.results

@@ -88,6 +88,8 @@ class EvalReport:
     predict_ms: float | None = None
     policy: dict[str, Any] = field(default_factory=dict)
     videos: list[str] = field(default_factory=list)
+    # MS-HAB: the task plan split evaluated on ('val' = MS-HAB's held-out episodes).
+    split: str | None = None
 
     def summary(self) -> str:
         runs = ", ".join(f"{100 * r:.1f}" for r in self.per_run)
@@ -98,9 +100,10 @@ class EvalReport:
             perturb.append(f"depth dropout {100 * self.depth_dropout:g} %")
         cond = f"; {', '.join(perturb)}" if perturb else ""
         pred = f", {self.predict_ms:.0f} ms per prediction" if self.predict_ms else ""
+        where = f" on MS-HAB's {self.split} task plans" if self.split else ""
         return (
             f"{self.task}: success {100 * self.mean:.1f} ± {100 * self.std:.1f} % "
-            f"({self.runs} run(s) x {self.episodes} unseen episodes, max {self.max_steps} steps, "
+            f"({self.runs} run(s) x {self.episodes} unseen episodes{where}, max {self.max_steps} steps, "
             f"seeds from {self.seed_offset}{cond}); per run: {runs}; "
             f"{self.env_steps} env steps in {self.wall_s:.0f} s{pred}"
         )
@@ -558,6 +561,7 @@ def evaluate(
     results.sort(key=lambda r: (r.run, r.index))
     per_run = [float(np.mean([r.success for r in results if r.run == run])) for run in range(runs)]
     report = EvalReport(
+        split=spec_task.split,
         task=spec_task.name,
         checkpoint=str(checkpoint),
         episodes=episodes,
