@@ -30,14 +30,14 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from geohat_data.sources.sim.collector import (  # noqa: E402
+from geohat_data.sim.collector import (  # noqa: E402
     RolloutSpec,
     collect,
     rollout_spec_for_task,
 )
-from geohat_data.sources.sim.experts import make_expert  # noqa: E402
-from geohat_data.sources.sim.runtime import make_env  # noqa: E402
-from geohat_data.sources.sim.tasks import get_task  # noqa: E402
+from geohat_data.sim.experts import make_expert  # noqa: E402
+from geohat_data.sim.runtime import make_env  # noqa: E402
+from geohat_data.sim.tasks import get_task  # noqa: E402
 
 
 def bare_stepping(spec: RolloutSpec, seeds: list[int]) -> tuple[int, float]:

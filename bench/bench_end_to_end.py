@@ -135,8 +135,8 @@ def main() -> None:
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="lightning")
 
-    from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sim.tasks import get_task
     from geohat_data.training import evaluate
 
     work = args.workdir

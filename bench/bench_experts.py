@@ -25,8 +25,8 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from geohat_data.sources.sim.envs import BUILTIN_ENV_IDS  # noqa: E402
-from geohat_data.sources.sim.experts.scripted import ScriptedExpert  # noqa: E402
+from geohat_data.sim.envs import BUILTIN_ENV_IDS  # noqa: E402
+from geohat_data.sim.experts.scripted import ScriptedExpert  # noqa: E402
 
 MAX_STEPS = 200
 

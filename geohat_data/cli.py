@@ -307,7 +307,7 @@ def tasks(as_json: bool) -> None:
     """List the declared tasks (pipelines/tasks/*.yaml plus folders on $GEOHAT_TASKS_PATH) and
     pooled task sets."""
     from geohat_data.config import ConfigError
-    from geohat_data.sources.sim.tasks import format_task_table, load_catalog
+    from geohat_data.sim.tasks import format_task_table, load_catalog
 
     try:
         catalog = load_catalog()
@@ -405,11 +405,11 @@ def collect(
     counts the task plan's scenes, prints the plan and exits 0 when ready, 2 otherwise."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
-    from geohat_data.sources.sim.collector import CollectionMismatchError, rollout_spec_for_task
-    from geohat_data.sources.sim.collector import collect as run_collect
-    from geohat_data.sources.sim.mshab_env import MSHABRequirementsError, require_mshab
-    from geohat_data.sources.sim.runtime import plan_env_batching, plan_run
-    from geohat_data.sources.sim.tasks import load_catalog
+    from geohat_data.sim.collector import CollectionMismatchError, rollout_spec_for_task
+    from geohat_data.sim.collector import collect as run_collect
+    from geohat_data.sim.mshab_env import MSHABRequirementsError, require_mshab
+    from geohat_data.sim.runtime import plan_env_batching, plan_run
+    from geohat_data.sim.tasks import load_catalog
     from geohat_data.store.lock import StoreLockedError
     from geohat_data.store.reader import StoreError
 
@@ -518,7 +518,7 @@ def _task_for_run(
             raise ValueError("--expert-type names the type of --expert-checkpoint: pass both")
         expert: dict[str, Any] = {"type": expert_type, "checkpoint": str(expert_checkpoint)}
         if expert_type.startswith("mshab_"):
-            from geohat_data.sources.sim.mshab_env import checkpoint_files
+            from geohat_data.sim.mshab_env import checkpoint_files
 
             expert["config"] = str(checkpoint_files(expert_checkpoint)[1])
         task = task.replace(expert=expert)
@@ -552,15 +552,15 @@ def train_expert_cmd(
     """Train a Stable-Baselines3 expert on a registered task with state observations, so new
     tasks get experts (`collect --expert-checkpoint OUT.zip --expert-type sb3_ppo`)."""
     from geohat_data.config import ConfigError
-    from geohat_data.sources.sim.tasks import get_task
-    from geohat_data.sources.sim.train_expert import train_expert
+    from geohat_data.sim.tasks import get_task
+    from geohat_data.sim.train_expert import train_expert
 
     try:
         task = get_task(task_name)
     except (ConfigError, KeyError, ValueError) as exc:
         _fail(str(exc).strip("'\""))
     if task.kind == "mshab":
-        from geohat_data.sources.sim.mshab_env import MSHABRequirementsError, require_mshab
+        from geohat_data.sim.mshab_env import MSHABRequirementsError, require_mshab
 
         try:
             require_mshab(task, sim_backend=task.sim_backend)

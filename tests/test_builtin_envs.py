@@ -20,11 +20,11 @@ gym = pytest.importorskip("gymnasium")
 pytest.importorskip("mani_skill")
 torch = pytest.importorskip("torch")
 
-from geohat_data.sources.sim.envs import BUILTIN_ENV_IDS  # noqa: E402
-from geohat_data.sources.sim.envs.drawer import DRAWER_TRAVEL  # noqa: E402
-from geohat_data.sources.sim.experts import make_expert  # noqa: E402
-from geohat_data.sources.sim.experts.base import Expert  # noqa: E402
-from geohat_data.sources.sim.experts.scripted import (  # noqa: E402
+from geohat_data.sim.envs import BUILTIN_ENV_IDS  # noqa: E402
+from geohat_data.sim.envs.drawer import DRAWER_TRAVEL  # noqa: E402
+from geohat_data.sim.experts import make_expert  # noqa: E402
+from geohat_data.sim.experts.base import Expert  # noqa: E402
+from geohat_data.sim.experts.scripted import (  # noqa: E402
     ARM_JOINTS,
     FetchArmKinematics,
     ScriptedExpert,

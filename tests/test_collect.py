@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
-from geohat_data.sources.sim.runtime import make_env
-from geohat_data.sources.sim.tasks import get_task, load_tasks
+from geohat_data.sim.collector import collect, rollout_spec_for_task
+from geohat_data.sim.runtime import make_env
+from geohat_data.sim.tasks import get_task, load_tasks
 from geohat_data.store.merge import merge_stores
 from geohat_data.store.reader import open_store
 from geohat_data.store.validate import validate_store
@@ -210,7 +210,7 @@ def test_truncate_at_success_false_keeps_whole_episodes(tmp_path: Path) -> None:
 
 
 def test_env_batching_is_one_rule_for_collect_and_evaluate(tmp_path: Path) -> None:
-    from geohat_data.sources.sim.runtime import plan_env_batching
+    from geohat_data.sim.runtime import plan_env_batching
 
     mshab, builtin = get_task("open_fridge"), get_task("builtin_pick_cube")
     # The GPU sim (MS-HAB's default) and --num-envs > 1 mean one in-process batch.
@@ -244,7 +244,7 @@ def test_env_batching_is_one_rule_for_collect_and_evaluate(tmp_path: Path) -> No
 
 
 def test_sb3_expert_failures_are_dropped_and_counted(tmp_path: Path) -> None:
-    from geohat_data.sources.sim.train_expert import train_expert
+    from geohat_data.sim.train_expert import train_expert
 
     task = get_task("builtin_pick_cube")
     model = train_expert(

@@ -22,8 +22,8 @@ TASK = "builtin_pick_cube"
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sim.tasks import get_task
 
     path = tmp_path_factory.mktemp("data") / "pick.zarr"
     report = collect(
@@ -65,9 +65,9 @@ def test_env_observation_converts_to_the_dataset_frame(store: Path, run: Any) ->
     observation, converted for the policy, equals the dataset's centre-cropped, normalized
     frame exactly (RGB, PointMap, validity, state)."""
     from geohat_data.dataset import GeoHATDataset
-    from geohat_data.sources.sim.collector import rollout_spec_for_task
-    from geohat_data.sources.sim.runtime import make_env
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import rollout_spec_for_task
+    from geohat_data.sim.runtime import make_env
+    from geohat_data.sim.tasks import get_task
     from geohat_data.store.reader import open_store
     from geohat_data.training import load_policy
 

@@ -18,8 +18,8 @@ import pytest
 import torch
 import yaml
 
-from geohat_data.sources.sim.experts.base import Expert
-from geohat_data.sources.sim.experts.mshab import (
+from geohat_data.sim.experts.base import Expert
+from geohat_data.sim.experts.mshab import (
     MSHABCheckpointError,
     MSHABCheckpointNotFoundError,
     MSHABExpert,
@@ -29,7 +29,7 @@ from geohat_data.sources.sim.experts.mshab import (
     file_sha256,
     load_mshab_expert,
 )
-from geohat_data.sources.sim.experts.obs import (
+from geohat_data.sim.experts.obs import (
     FrameStack,
     MSHABObsError,
     depth_frames,

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import torch
 
-from geohat_data.sources.sim.experts import make_expert
-from geohat_data.sources.sim.experts.base import Expert
-from geohat_data.sources.sim.experts.sb3 import (
+from geohat_data.sim.experts import make_expert
+from geohat_data.sim.experts.base import Expert
+from geohat_data.sim.experts.sb3 import (
     SB3CheckpointError,
     SB3CheckpointNotFoundError,
     SB3Expert,
@@ -29,7 +29,7 @@ from geohat_data.sources.sim.experts.sb3 import (
     flatten_state_obs,
     load_sb3_expert,
 )
-from geohat_data.sources.sim.train_expert import (
+from geohat_data.sim.train_expert import (
     evaluate,
     evaluate_success_rate,
     state_env_kwargs,
@@ -48,7 +48,7 @@ SMALL_NET = {"net_arch": [32, 32]}
 def _state_env(**kwargs: Any) -> Any:
     import gymnasium as gym
 
-    import geohat_data.sources.sim.envs  # noqa: F401  (registers the GeoHAT envs)
+    import geohat_data.sim.envs  # noqa: F401  (registers the GeoHAT envs)
 
     return gym.make(ENV_ID, **state_env_kwargs({**ENV_KWARGS, **kwargs}))
 

@@ -96,7 +96,7 @@ def _path_pattern(node: ast.AST, names: dict[str, str]) -> str:
 
 
 def _mshab_tasks() -> list[Any]:
-    from geohat_data.sources.sim.tasks import load_tasks
+    from geohat_data.sim.tasks import load_tasks
 
     return [t for t in load_tasks().values() if t.kind == "mshab"]
 
@@ -153,7 +153,7 @@ def test_generator_constants_match_the_task_files() -> None:
 
 
 def test_make_env_defaults_and_wrapper_order() -> None:
-    from geohat_data.sources.sim.mshab_env import MSHAB_WRAPPER_ORDER
+    from geohat_data.sim.mshab_env import MSHAB_WRAPPER_ORDER
 
     make = _tree("envs/make.py")
     (cls,) = [n for n in make.body if isinstance(n, ast.ClassDef) and n.name == "EnvConfig"]
@@ -283,7 +283,7 @@ def test_gym_make_of_every_task_binds_to_mshab_and_maniskill(
 ) -> None:
     import gymnasium as gym
 
-    from geohat_data.sources.sim.mshab_env import mshab_env_kwargs
+    from geohat_data.sim.mshab_env import mshab_env_kwargs
 
     gen_kwargs = {
         k: _literal(v)
@@ -334,8 +334,8 @@ def test_gym_make_of_every_task_binds_to_mshab_and_maniskill(
 def test_env_kwargs_of_every_task_bind_statically(num_envs: int, tmp_path: Path) -> None:
     """`bind_env_kwargs` (what --check runs) accepts every task's kwargs, and names `cam_dim`,
     which MS-HAB main passes on to ManiSkill's BaseEnv, as the one it rejects."""
-    from geohat_data.sources.sim.mshab_env import mshab_env_kwargs
-    from geohat_data.sources.sim.runtime import bind_env_kwargs
+    from geohat_data.sim.mshab_env import mshab_env_kwargs
+    from geohat_data.sim.runtime import bind_env_kwargs
 
     for task in _mshab_tasks():
         kwargs = mshab_env_kwargs(
@@ -365,8 +365,8 @@ def test_a_camera_size_argument_is_what_mshab_main_rejects(
     """Reproduces the fixed bug: `cam_dim` reaches BaseEnv.__init__ and raises TypeError."""
     import gymnasium as gym
 
-    from geohat_data.sources.sim.mshab_env import mshab_env_kwargs
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.mshab_env import mshab_env_kwargs
+    from geohat_data.sim.tasks import get_task
 
     task = get_task("open_fridge")
     data = _synthetic_plans(tmp_path, "open")
@@ -448,7 +448,7 @@ def test_observation_wrappers_equal_the_expert_inputs() -> None:
     import gymnasium as gym
     from mshab.envs.wrappers import FetchDepthObservationWrapper, FrameStack
 
-    from geohat_data.sources.sim.experts.mshab import MSHABExpert, build_mshab_agent
+    from geohat_data.sim.experts.mshab import MSHABExpert, build_mshab_agent
 
     class Env(gym.Env):
         """A gym.Env face of the raw env: its spaces follow update_obs_space, as BaseEnv's."""
@@ -497,8 +497,8 @@ def test_observation_wrappers_equal_the_expert_inputs() -> None:
 def test_head_zeroing_equals_fetch_action_wrapper() -> None:
     from mshab.envs.wrappers import FetchActionWrapper
 
-    from geohat_data.sources.sim.collector import executed_actions, rollout_spec_for_task
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import executed_actions, rollout_spec_for_task
+    from geohat_data.sim.tasks import get_task
 
     task = get_task("open_fridge")
     spec = rollout_spec_for_task(task)
@@ -521,7 +521,7 @@ def test_mshab_agents_load_strictly_and_act_the_same(tmp_path: Path, sac_extra: 
     from mshab.agents.ppo import Agent as PPOAgent
     from mshab.agents.sac.agent import Agent as SACAgent
 
-    from geohat_data.sources.sim.experts.mshab import SAC_DEFAULTS, load_mshab_expert
+    from geohat_data.sim.experts.mshab import SAC_DEFAULTS, load_mshab_expert
 
     torch.manual_seed(1)
     b = 4
@@ -592,7 +592,7 @@ def test_label_filter_equals_mshab_labels(subtask: str, type_id: int) -> None:
 
     from mshab.utils.label_dataset import get_episode_label_and_events
 
-    from geohat_data.sources.sim.collector import InfoHistory, RolloutSpec, _label_judge
+    from geohat_data.sim.collector import InfoHistory, RolloutSpec, _label_judge
 
     n, steps = 6, 40
     rng = np.random.default_rng(type_id)
@@ -646,7 +646,7 @@ def test_label_filter_equals_mshab_labels(subtask: str, type_id: int) -> None:
 
 # ------------------------------------------------------------------ planner and scenes
 def test_scene_slots_follow_mshab_and_cover_scenes() -> None:
-    from geohat_data.sources.sim.mshab_env import (
+    from geohat_data.sim.mshab_env import (
         UnevenScenesError,
         batch_size_for_scenes,
         check_scene_coverage,
@@ -689,7 +689,7 @@ def _planner_env(num_envs: int) -> Any:
 
 
 def test_planner_never_repeats_an_episode_and_rebuilds_it_from_options() -> None:
-    from geohat_data.sources.sim.mshab_env import (
+    from geohat_data.sim.mshab_env import (
         MSHABEpisodeKey,
         MSHABEpisodePlanner,
         MSHABEpisodesExhaustedError,
@@ -845,11 +845,11 @@ def test_stored_indices_rebuild_the_episode(
 ) -> None:
     """Reset options made from an episode's metadata rebuild it: the same first state, and the
     stored actions replayed give the stored states."""
-    from geohat_data.sources.sim.collector import rollout_spec_for_task
-    from geohat_data.sources.sim.mshab_env import MSHABEpisodeKey, MSHABEpisodePlanner
-    from geohat_data.sources.sim.observe import state_from_obs
-    from geohat_data.sources.sim.runtime import make_env
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import rollout_spec_for_task
+    from geohat_data.sim.mshab_env import MSHABEpisodeKey, MSHABEpisodePlanner
+    from geohat_data.sim.observe import state_from_obs
+    from geohat_data.sim.runtime import make_env
+    from geohat_data.sim.tasks import get_task
     from geohat_data.store.reader import open_store
 
     monkeypatch.setenv("MS_ASSET_DIR", str(synthetic["root"] / "ms"))
@@ -903,7 +903,7 @@ def test_check_prints_a_ready_plan_on_the_synthetic_assets(synthetic: dict) -> N
 def test_check_of_every_mshab_task_binds_against_mshab(tmp_path: Path) -> None:
     """Without assets: the plan still binds the kwargs against MS-HAB's and ManiSkill's
     signatures and lists what is missing with the commands to get it."""
-    from geohat_data.sources.sim.runtime import plan_run
+    from geohat_data.sim.runtime import plan_run
 
     for task in _mshab_tasks():
         plan = plan_run(
@@ -950,7 +950,7 @@ def test_evaluate_on_mshab_env_runs_synchronized_full_episodes(
     spawn it was; `split="val"` reads the val task plans. No expert checkpoint is needed."""
     import mani_skill
 
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.tasks import get_task
     from geohat_data.training import evaluate
     from tests.helpers import mshab_synthetic
 
@@ -979,9 +979,9 @@ def test_evaluate_on_mshab_env_runs_synchronized_full_episodes(
 
 
 def test_gpu_batch_fits_the_scene_count(synthetic: dict, monkeypatch: pytest.MonkeyPatch) -> None:
-    from geohat_data.sources.sim.collector import rollout_spec_for_task
-    from geohat_data.sources.sim.mshab_env import UnevenScenesError, fit_batch_to_scenes
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import rollout_spec_for_task
+    from geohat_data.sim.mshab_env import UnevenScenesError, fit_batch_to_scenes
+    from geohat_data.sim.tasks import get_task
 
     monkeypatch.setenv("GEOHAT_TASKS_PATH", str(synthetic["root"] / "tasks"))
     spec = rollout_spec_for_task(get_task("synth_pick"), asset_dir=synthetic["paths"]["asset_dir"])

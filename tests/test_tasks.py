@@ -13,14 +13,14 @@ import pytest
 import yaml
 
 from geohat_data.config import ConfigError, load_schema
-from geohat_data.sources.sim import tasks as tasks_mod
-from geohat_data.sources.sim.mshab_env import (
+from geohat_data.sim import tasks as tasks_mod
+from geohat_data.sim.mshab_env import (
     MSHABRequirementsError,
     check_mshab_requirements,
     mshab_event_label_filter,
     require_mshab,
 )
-from geohat_data.sources.sim.tasks import (
+from geohat_data.sim.tasks import (
     PRIVILEGED_EXTRA_DIMS,
     STATE_TERM_PREFIX,
     TaskSpec,
@@ -202,7 +202,7 @@ def test_builtin_tasks() -> None:
     for name, (env_id, subtask, expert_name) in expected.items():
         task = get_task(name)
         assert task.kind == "builtin" and task.env_id == env_id and task.subtask == subtask
-        assert task.env_module == "geohat_data.sources.sim.envs"
+        assert task.env_module == "geohat_data.sim.envs"
         assert task.expert == {"type": "scripted", "name": expert_name}
         assert task.num_envs("cpu") == 2 and task.num_envs() == 2 and task.sim_backend == "cpu"
         assert task.mshab is None and task.episode_filter == {"type": "success"}

@@ -26,8 +26,8 @@ FAST = {"training.optimizer.lr": 3e-3, "training.lr_scheduler.warmup_steps": 10}
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sim.tasks import get_task
 
     path = tmp_path_factory.mktemp("data") / "pick.zarr"
     report = collect(

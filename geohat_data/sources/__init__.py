@@ -1,1 +1,2 @@
-"""Sources that turn recordings (ManiSkill / MS-HAB h5, sim rollouts, ROS bags) into Episodes."""
+"""Converters of recordings into Episodes: ManiSkill / MS-HAB h5 files and ROS bags (sim
+rollouts are made in `geohat_data.sim`)."""

@@ -17,17 +17,17 @@ from typing import Any
 _EXPORTS = {
     "train": "geohat_data.training.train",
     "TrainResult": "geohat_data.training.train",
-    "evaluate": "geohat_data.training.evaluate",
-    "EvalReport": "geohat_data.training.evaluate",
-    "EVAL_SEED_OFFSET": "geohat_data.training.evaluate",
-    "eval_seeds": "geohat_data.training.evaluate",
+    "evaluate": "geohat_data.sim.evaluate",
+    "EvalReport": "geohat_data.sim.evaluate",
+    "EVAL_SEED_OFFSET": "geohat_data.sim.evaluate",
+    "eval_seeds": "geohat_data.sim.evaluate",
     "load_policy": "geohat_data.training.checkpoint",
     "RunnablePolicy": "geohat_data.training.checkpoint",
     "read_checkpoint": "geohat_data.training.checkpoint",
     "CheckpointError": "geohat_data.training.checkpoint",
     "GeoHATLitModule": "geohat_data.training.module",
     "GeoHATDataModule": "geohat_data.training.datamodule",
-    "ObservationConverter": "geohat_data.training.observation",
+    "ObservationConverter": "geohat_data.sim.policy_input",
 }
 # Functions that share their name with their submodule (train.py: train, evaluate.py: evaluate).
 _SHADOWED = {"train", "evaluate"}

@@ -31,7 +31,7 @@ import torch
 
 from geohat_data.dataset import Normalizer
 from geohat_data.embodiment import Embodiment
-from geohat_data.training.observation import (
+from geohat_data.sim.policy_input import (
     DEFAULT_CAMERAS,
     ObservationConverter,
     state_layout,

@@ -292,8 +292,8 @@ def evaluate_cmd(
     run full 200-step episodes on MS-HAB's task plans (`--split val`: its held-out ones)."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
+    from geohat_data.sim.evaluate import EVAL_SEED_OFFSET, check_evaluation, evaluate
     from geohat_data.training.checkpoint import CheckpointError
-    from geohat_data.training.evaluate import EVAL_SEED_OFFSET, check_evaluation, evaluate
 
     if check:
         try:
@@ -315,7 +315,7 @@ def evaluate_cmd(
         sys.exit(0 if plan.ok else 2)
 
     try:
-        from geohat_data.sources.sim.mshab_env import MSHABRequirementsError
+        from geohat_data.sim.mshab_env import MSHABRequirementsError
     except ImportError:  # gymnasium missing: MS-HAB tasks fail later with their own message
         MSHABRequirementsError = RuntimeError  # noqa: N806
 

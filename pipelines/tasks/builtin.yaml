@@ -1,12 +1,12 @@
-# Built-in offline scenes (geohat_data.sources.sim.envs, no downloads) with scripted privileged
-# experts (geohat_data.sources.sim.experts.scripted). They stand in for the MS-HAB subtasks on a
+# Built-in offline scenes (geohat_data.sim.envs, no downloads) with scripted privileged
+# experts (geohat_data.sim.experts.scripted). They stand in for the MS-HAB subtasks on a
 # machine without MS-HAB, its assets or a GPU. Schema: schemas/task.schema.json.
 family: builtin
 description: "Offline Fetch scenes: pick / place a cube on a table, open / close a cabinet drawer."
 
 defaults:
   kind: builtin
-  env_module: geohat_data.sources.sim.envs
+  env_module: geohat_data.sim.envs
   env_kwargs:
     robot_uids: fetch
     control_mode: pd_joint_delta_pos

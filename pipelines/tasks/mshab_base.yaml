@@ -32,7 +32,7 @@ defaults:
     # pass every unknown key on to ManiSkill's BaseEnv.__init__, which rejects it (a `cam_dim`
     # exists only on a side branch of MS-HAB); Fetch's cameras are 128x128 already, the size of
     # the paper's and the released datasets' images. With one env per process the collector adds
-    # randomize_build_configs_per_env (see geohat_data/sources/sim/mshab_env.py).
+    # randomize_build_configs_per_env (see geohat_data/sim/mshab_env.py).
     require_build_configs_repeated_equally_across_envs: false
     add_event_tracker_info: true
     robot_force_mult: 0.001

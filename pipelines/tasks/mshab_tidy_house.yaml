@@ -5,7 +5,7 @@
 # The 9 targets are MS-HAB's per-object RL checkpoints for this task
 # (POLICY_TYPE_TASK_SUBTASK_TO_TARG_IDS['rl'] in mshab/evaluate.py; the `all` checkpoint, one
 # policy for every object, is not used). With the assets installed,
-# geohat_data.sources.sim.tasks.installed_mshab_targets() lists the task_plans on disk.
+# geohat_data.sim.tasks.installed_mshab_targets() lists the task_plans on disk.
 family: mshab_tidy_house
 inherit: mshab_base
 description: "MS-HAB TidyHouse: pick / place each of 9 YCB objects; Pick All and Place All pools."

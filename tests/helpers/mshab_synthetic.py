@@ -81,7 +81,7 @@ def write_assets(root: Path, *, split: str = "train") -> dict[str, Path]:
     import torch
     import yaml
 
-    from geohat_data.sources.sim.experts.mshab import build_mshab_agent
+    from geohat_data.sim.experts.mshab import build_mshab_agent
 
     assets = root / "data"
     (assets / "assets/mani_skill2_ycb/models").mkdir(parents=True, exist_ok=True)

@@ -110,11 +110,11 @@ def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
 
 def make_outputs(root: Path) -> dict[str, Path]:
     """Run every data producer on fixed inputs under `root`; returns the stores written."""
+    from geohat_data.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sim.tasks import get_task
     from geohat_data.sources.bags import convert_bags
     from geohat_data.sources.maniskill_h5 import convert_h5
     from geohat_data.sources.record_demo import record_demo_episodes
-    from geohat_data.sources.sim.collector import collect, rollout_spec_for_task
-    from geohat_data.sources.sim.tasks import get_task
     from tests.helpers.bags import BagSpec, write_bag
 
     root.mkdir(parents=True, exist_ok=True)

@@ -5,17 +5,17 @@ from __future__ import annotations
 from importlib import import_module
 from typing import Any
 
-from geohat_data.sources.sim.experts.base import Expert
+from geohat_data.sim.experts.base import Expert
 
 # expert type (as declared in pipelines/tasks) -> "module:factory"; each factory takes the
 # expert spec dict and returns an Expert. Imported lazily: torch/SB3 load only when used.
 EXPERT_FACTORIES = {
-    "scripted": "geohat_data.sources.sim.experts.scripted:make_scripted_expert",
-    "mshab_ppo": "geohat_data.sources.sim.experts.mshab:expert_from_spec",
-    "mshab_sac": "geohat_data.sources.sim.experts.mshab:expert_from_spec",
-    "sb3_ppo": "geohat_data.sources.sim.experts.sb3:expert_from_spec",
-    "sb3_sac": "geohat_data.sources.sim.experts.sb3:expert_from_spec",
-    "random": "geohat_data.sources.sim.experts.random_walk:expert_from_spec",
+    "scripted": "geohat_data.sim.experts.scripted:make_scripted_expert",
+    "mshab_ppo": "geohat_data.sim.experts.mshab:expert_from_spec",
+    "mshab_sac": "geohat_data.sim.experts.mshab:expert_from_spec",
+    "sb3_ppo": "geohat_data.sim.experts.sb3:expert_from_spec",
+    "sb3_sac": "geohat_data.sim.experts.sb3:expert_from_spec",
+    "random": "geohat_data.sim.experts.random_walk:expert_from_spec",
 }
 
 

@@ -32,7 +32,7 @@ import torch
 import yaml
 from torch import nn
 
-from geohat_data.sources.sim.experts.obs import (
+from geohat_data.sim.experts.obs import (
     MSHAB_CAMERAS,
     MSHAB_FRAME_STACK,
     MSHAB_STATE_DIM,

@@ -138,7 +138,7 @@ def _video_frame(
 ) -> np.ndarray:
     """One video frame of env i: per camera, RGB and depth (colour-mapped), side by side."""
     from geohat_data.geometry import pointmap_from_depth
-    from geohat_data.training.observation import _numpy
+    from geohat_data.sim.policy_input import _numpy
     from geohat_data.view import depth_colors
 
     tiles = []
@@ -176,8 +176,8 @@ def run_policy_rollouts(
     records the first such step."""
     import torch
 
-    from geohat_data.sources.sim.collector import make_planner
-    from geohat_data.sources.sim.runtime import batch_flags, num_envs_of, reset_envs
+    from geohat_data.sim.collector import make_planner
+    from geohat_data.sim.runtime import batch_flags, num_envs_of, reset_envs
 
     spec = cfg.spec
     num_envs = num_envs_of(env)
@@ -310,7 +310,7 @@ def run_policy_rollouts(
 
 def _worker_main(cfg: _RolloutConfig, jobs: Any, results: Any) -> None:
     try:
-        from geohat_data.sources.sim.runtime import limit_worker_threads, make_env
+        from geohat_data.sim.runtime import limit_worker_threads, make_env
 
         limit_worker_threads()
         from geohat_data.training.checkpoint import load_policy
@@ -340,7 +340,7 @@ def _run_in_process(
     handle: Callable[[EpisodeResult], None],
     on_predict: Callable[[float], None],
 ) -> int:
-    from geohat_data.sources.sim.runtime import make_env
+    from geohat_data.sim.runtime import make_env
 
     env = make_env(cfg.spec, num_envs)
     pending = list(todo)
@@ -359,7 +359,7 @@ def _run_with_workers(
     handle: Callable[[EpisodeResult], None],
     on_predict: Callable[[float], None],
 ) -> None:
-    from geohat_data.sources.sim.runtime import stop_workers, worker_messages
+    from geohat_data.sim.runtime import stop_workers, worker_messages
 
     ctx = mp.get_context("spawn")
     jobs: Any = ctx.Queue()
@@ -459,9 +459,9 @@ def evaluate(
     """
     from tqdm.auto import tqdm
 
-    from geohat_data.sources.sim.collector import rollout_spec_for_task
-    from geohat_data.sources.sim.runtime import plan_env_batching
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.collector import rollout_spec_for_task
+    from geohat_data.sim.runtime import plan_env_batching
+    from geohat_data.sim.tasks import get_task
     from geohat_data.training.checkpoint import load_policy
 
     t0 = time.perf_counter()
@@ -474,7 +474,7 @@ def evaluate(
     spec_task = (get_task(task) if isinstance(task, str) else task).with_split(split)
     backend = sim_backend or spec_task.sim_backend
     if spec_task.kind == "mshab":
-        from geohat_data.sources.sim.mshab_env import require_mshab
+        from geohat_data.sim.mshab_env import require_mshab
 
         require_mshab(
             spec_task,
@@ -524,7 +524,7 @@ def evaluate(
     workers = min(batch.workers, len(todo))
     n_envs = batch.num_envs
     if spec.episode_planner and batch.in_process and n_envs > 1:
-        from geohat_data.sources.sim.mshab_env import fit_batch_to_scenes
+        from geohat_data.sim.mshab_env import fit_batch_to_scenes
 
         n_envs, warning = fit_batch_to_scenes(
             spec, n_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
@@ -602,8 +602,8 @@ def check_evaluation(
     """`evaluate --check`: the run's plan (`runtime.plan_run`, without the MS-HAB expert, which
     evaluation never loads) plus whether the checkpoint fits the task (state, actions,
     cameras). Nothing is built."""
-    from geohat_data.sources.sim.runtime import plan_run
-    from geohat_data.sources.sim.tasks import get_task
+    from geohat_data.sim.runtime import plan_run
+    from geohat_data.sim.tasks import get_task
     from geohat_data.training.checkpoint import CheckpointError, load_policy
 
     spec_task = (get_task(task) if isinstance(task, str) else task).with_split(split)

@@ -29,7 +29,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Articulation, Link, Pose
 
-from geohat_data.sources.sim.envs.common import (
+from geohat_data.sim.envs.common import (
     CABINET_COLLISION_BIT,
     GeoHATSubtaskEnv,
     _np,

@@ -26,8 +26,8 @@ from geohat_data.geometry import (
     perturb_depth,
     pointmap_from_depth,
 )
-from geohat_data.sources.sim.observe import state_from_obs
-from geohat_data.sources.sim.tasks import PRIVILEGED_EXTRA_DIMS, STATE_TERM_PREFIX
+from geohat_data.sim.observe import state_from_obs
+from geohat_data.sim.tasks import PRIVILEGED_EXTRA_DIMS, STATE_TERM_PREFIX
 
 # Fetch's sensor uids as the dataset names them (the built-in and MS-HAB tasks' `cameras`).
 DEFAULT_CAMERAS = {"fetch_head": "head", "fetch_hand": "wrist"}

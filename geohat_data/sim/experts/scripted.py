@@ -1,4 +1,4 @@
-"""Whole-body scripted experts for the built-in scenes (`geohat_data.sources.sim.envs`).
+"""Whole-body scripted experts for the built-in scenes (`geohat_data.sim.envs`).
 
 Each expert is a per-env phase machine over privileged simulator state (object, goal and drawer
 poses read from the env), driving every part of Fetch through `pd_joint_delta_pos`:

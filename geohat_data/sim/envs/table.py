@@ -27,7 +27,7 @@ from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor, Pose
 
-from geohat_data.sources.sim.envs.common import GeoHATSubtaskEnv, _reach
+from geohat_data.sim.envs.common import GeoHATSubtaskEnv, _reach
 
 TABLE_HEIGHT = 0.72
 TABLE_TOP_THICKNESS = 0.04

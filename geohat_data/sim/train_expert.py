@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 # Registering the built-in GeoHAT scenes (ManiSkill's own envs register on `mani_skill.envs`).
-DEFAULT_SETUP_MODULES: tuple[str, ...] = ("mani_skill.envs", "geohat_data.sources.sim.envs")
+DEFAULT_SETUP_MODULES: tuple[str, ...] = ("mani_skill.envs", "geohat_data.sim.envs")
 DEFAULT_CONTROL_MODE = "pd_joint_delta_pos"
 # env kwargs that make no sense for state-only training on one CPU env; dropped.
 _DROPPED_KWARGS = ("render_mode", "num_envs", "sensor_configs", "human_render_camera_configs")
@@ -127,7 +127,7 @@ def _as_expert(model_or_expert: Any) -> Any:
         return model_or_expert
     from stable_baselines3 import PPO, SAC
 
-    from geohat_data.sources.sim.experts.sb3 import SB3Expert
+    from geohat_data.sim.experts.sb3 import SB3Expert
 
     for cls, algo in ((PPO, "ppo"), (SAC, "sac")):
         if isinstance(model_or_expert, cls):
@@ -157,7 +157,7 @@ def evaluate(
     """
     import gymnasium as gym
 
-    from geohat_data.sources.sim.experts.sb3 import SB3Expert
+    from geohat_data.sim.experts.sb3 import SB3Expert
 
     expert = _as_expert(model_or_expert)
     if isinstance(expert, SB3Expert):
@@ -326,7 +326,7 @@ def train_expert(
     """
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    from geohat_data.sources.sim.experts.sb3 import ALGOS, algo_class, file_sha256
+    from geohat_data.sim.experts.sb3 import ALGOS, algo_class, file_sha256
 
     t_start = time.perf_counter()
     arguments = {

@@ -310,7 +310,7 @@ def resolve_checkpoint(path: str | Path) -> Path:
     tried = f"{p}" if p.suffix == ".zip" else f"{p} (nor {with_zip})"
     raise SB3CheckpointNotFoundError(
         f"{tried}: no such Stable-Baselines3 model; train one with `geohat-data train-expert` "
-        "(geohat_data.sources.sim.train_expert.train_expert) or fix the task's expert.checkpoint"
+        "(geohat_data.sim.train_expert.train_expert) or fix the task's expert.checkpoint"
     )
 
 

@@ -415,7 +415,7 @@ def plan_run(task: Any, *, need_expert: bool = True, **kwargs: Any) -> RunPlan:
     asset_dir, checkpoint_root, expert_checkpoint, allow_uneven_scenes). `need_expert` is False
     for evaluate, which loads no expert."""
     if task.kind == "mshab":
-        from geohat_data.sources.sim.mshab_env import plan_mshab_run
+        from geohat_data.sim.mshab_env import plan_mshab_run
 
         return plan_mshab_run(task, need_expert=need_expert, **kwargs)
     for key in ("asset_dir", "checkpoint_root", "expert_checkpoint", "allow_uneven_scenes"):

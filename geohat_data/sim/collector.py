@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from geohat_data.embodiment import Embodiment
-from geohat_data.sources.sim.observe import FrameRecorder
-from geohat_data.sources.sim.runtime import (
+from geohat_data.sim.observe import FrameRecorder
+from geohat_data.sim.runtime import (
     batch_flags,
     limit_worker_threads,
     make_env,
@@ -48,7 +48,7 @@ from geohat_data.sources.sim.runtime import (
     stop_workers,
     worker_messages,
 )
-from geohat_data.sources.sim.tasks import PRIVILEGED_EXTRA_DIMS
+from geohat_data.sim.tasks import PRIVILEGED_EXTRA_DIMS
 
 
 @dataclass(frozen=True)
@@ -73,9 +73,9 @@ class RolloutSpec:
     zero_head_actions: bool = False
     head_action_dims: tuple[int, ...] = (8, 9)
     embodiment: str = "fetch_mshab"
-    setup_modules: tuple[str, ...] = ("geohat_data.sources.sim.envs",)
+    setup_modules: tuple[str, ...] = ("geohat_data.sim.envs",)
     # "module:function(spec, num_envs) -> env"; MS-HAB tasks use mshab_env.make_collect_env.
-    env_factory: str = "geohat_data.sources.sim.runtime:make_gym_env"
+    env_factory: str = "geohat_data.sim.runtime:make_gym_env"
     env_factory_args: dict[str, Any] = field(default_factory=dict)
     # "module:function(exclude) -> planner": chooses each reset's episode and records its
     # identity (MS-HAB: mshab_env.make_episode_planner); "" for none.
@@ -137,13 +137,13 @@ def rollout_spec_for_task(
     sim_backend: str | None = None,
 ) -> RolloutSpec:
     """Turn a declared task (`tasks.TaskSpec`) into what the workers run."""
-    from geohat_data.sources.sim.tasks import resolve_paths
+    from geohat_data.sim.tasks import resolve_paths
 
     expert = dict(task.expert)
     kwargs = dict(task.env_kwargs)
     if sim_backend:
         kwargs["sim_backend"] = sim_backend
-    factory, factory_args, planner = "geohat_data.sources.sim.runtime:make_gym_env", {}, ""
+    factory, factory_args, planner = "geohat_data.sim.runtime:make_gym_env", {}, ""
     if expert_checkpoint is not None:
         expert["checkpoint_path"] = str(expert_checkpoint)
     elif "checkpoint" in expert:
@@ -151,8 +151,8 @@ def rollout_spec_for_task(
         expert["checkpoint_path"] = str(paths.checkpoint)
     mshab = task.kind == "mshab"
     if mshab:
-        factory = "geohat_data.sources.sim.mshab_env:make_collect_env"
-        planner = "geohat_data.sources.sim.mshab_env:make_episode_planner"
+        factory = "geohat_data.sim.mshab_env:make_collect_env"
+        planner = "geohat_data.sim.mshab_env:make_episode_planner"
         factory_args = {
             "task": task.to_dict(),
             "asset_dir": str(asset_dir) if asset_dir else None,
@@ -257,7 +257,7 @@ class InfoHistory:
 
 def _label_judge(spec: RolloutSpec, env: Any) -> Callable[[np.ndarray, Any], tuple[bool, str]]:
     """MS-HAB's label filter as a function of one episode's success flags and infos."""
-    from geohat_data.sources.sim.mshab_env import MSHABEventLabelFilter
+    from geohat_data.sim.mshab_env import MSHABEventLabelFilter
 
     label_filter = MSHABEventLabelFilter(accept=tuple(spec.episode_filter["accept"]))
 
@@ -418,7 +418,7 @@ def run_rollouts(
 def _worker_main(spec: RolloutSpec, exclude: list[Any], tasks: Any, results: Any) -> None:
     try:
         limit_worker_threads()
-        from geohat_data.sources.sim.experts import make_expert
+        from geohat_data.sim.experts import make_expert
 
         env = make_env(spec)
         expert = make_expert(spec.expert, device=str(env.unwrapped.device))
@@ -582,7 +582,7 @@ def collect(
     batch = plan_env_batching(spec, None, workers, num_envs)
     report = CollectReport(path=str(out), wanted=episodes)
     if spec.episode_planner and batch.in_process and batch.num_envs > 1:
-        from geohat_data.sources.sim.mshab_env import fit_batch_to_scenes
+        from geohat_data.sim.mshab_env import fit_batch_to_scenes
 
         n, warning = fit_batch_to_scenes(
             spec, batch.num_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
@@ -754,7 +754,7 @@ def _collect_in_process(
     report: CollectReport,
     exclude: list[Any],
 ) -> dict[str, Any]:
-    from geohat_data.sources.sim.experts import make_expert
+    from geohat_data.sim.experts import make_expert
 
     env = make_env(spec, num_envs)
     # The expert runs where the sim's tensors are (the GPU for the GPU sim).

@@ -5,8 +5,8 @@ Importing this package registers `GeoHAT-PickCube-v0`, `GeoHAT-PlaceCube-v0`,
 downloaded).
 """
 
-from geohat_data.sources.sim.envs.drawer import GeoHATCloseDrawerEnv, GeoHATOpenDrawerEnv
-from geohat_data.sources.sim.envs.table import GeoHATPickCubeEnv, GeoHATPlaceCubeEnv
+from geohat_data.sim.envs.drawer import GeoHATCloseDrawerEnv, GeoHATOpenDrawerEnv
+from geohat_data.sim.envs.table import GeoHATPickCubeEnv, GeoHATPlaceCubeEnv
 
 BUILTIN_ENV_IDS = {
     "pick": "GeoHAT-PickCube-v0",

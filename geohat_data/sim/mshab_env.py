@@ -57,8 +57,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from geohat_data.sources.sim.runtime import RunPlan
-from geohat_data.sources.sim.tasks import (
+from geohat_data.sim.runtime import RunPlan
+from geohat_data.sim.tasks import (
     ASSET_DIR_ENV,
     CHECKPOINTS_ENV,
     TaskPaths,
@@ -331,7 +331,7 @@ def check_mshab_requirements(
     the expert checkpoint the run loads: `expert_checkpoint` if given, else the task's (policy.pt
     and config.yml, whose `algo.name` must match the expert type). Called once per run, by the
     process that starts it: env factories and workers do not repeat it."""
-    from geohat_data.sources.sim.runtime import is_gpu_backend
+    from geohat_data.sim.runtime import is_gpu_backend
 
     if task.kind != "mshab":
         raise ValueError(f"task '{task.name}' is a {task.kind} task, not an MS-HAB one")
@@ -459,7 +459,7 @@ def make_mshab_env(
     observations, as MS-HAB's recorder sees them (the MS-HAB expert stacks frames and assembles
     the 42-dim state itself). Does not check requirements: the run's driver did that once
     (`require_mshab`)."""
-    from geohat_data.sources.sim.runtime import resolve_backend
+    from geohat_data.sim.runtime import resolve_backend
 
     backend = resolve_backend(sim_backend or task.sim_backend)
     paths = resolve_paths(task, asset_dir=asset_dir)
@@ -749,7 +749,7 @@ def plan_mshab_run(
     requirements (`check_mshab_requirements`), the env batching, the scene count of the task
     plan and how the batch covers it, and the gym.make keyword arguments bound against the
     installed MS-HAB and ManiSkill signatures (when `mshab` imports)."""
-    from geohat_data.sources.sim.runtime import bind_env_kwargs, plan_env_batching, resolve_backend
+    from geohat_data.sim.runtime import bind_env_kwargs, plan_env_batching, resolve_backend
 
     backend = resolve_backend(sim_backend or task.sim_backend)
     missing = check_mshab_requirements(

@@ -1,1 +1,0 @@
-"""Simulated sources: task definitions, built-in scenes, experts and the collector."""
