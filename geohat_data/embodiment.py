@@ -1,11 +1,18 @@
-"""Named state/action dimensions, the arm/base action split and padding semantics.
+"""Named state/action dimensions, the arm/base action split and padding semantics, and the state
+vocabulary: which terms a recorded state is made of and the names they give.
 
 An embodiment is data (`pipelines/embodiments/*.yaml`, schema `embodiment`) and travels with every
 dataset in its root attributes, so a dataset, and a policy trained on it, knows what each number is.
+
+A state vector is the concatenation of state terms (`qpos`, `qvel` from obs["agent"],
+`tcp_pose_wrt_base` from obs["extra"]), each named by the embodiment's names with the term's
+prefix, then privileged extras (obs["extra"][<extra>], named `<extra>_<i>`). `state_names` builds
+the names from (terms, extras) and `state_composition` recovers (terms, extras) from the names.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,6 +20,12 @@ from typing import Any
 import numpy as np
 
 from geohat_data.config import ConfigError, load_file, resolve_pipeline, validate_against
+
+# Embodiment state names of each state term (the naming convention of every embodiment file).
+STATE_TERM_PREFIX = {"qpos": "qpos_", "qvel": "qvel_", "tcp_pose_wrt_base": "tcp_"}
+# MS-HAB's obs["extra"] terms beyond the proprio (REFERENCE.md section 2) and their widths:
+# object pose xyz + wxyz, goal position xyz, grasp flag.
+PRIVILEGED_EXTRA_DIMS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3, "is_grasped": 1}
 
 
 @dataclass(frozen=True)
@@ -97,5 +110,76 @@ class Embodiment:
             return self
         return Embodiment({**self.spec, "state": {**self.spec["state"], "names": list(names)}})
 
+    def term_names(self, term: str) -> list[str]:
+        """The state names of one state term (ValueError for an unknown term or one this
+        embodiment has no names for)."""
+        if term not in STATE_TERM_PREFIX:
+            raise ValueError(f"unknown state term {term!r} (known: {sorted(STATE_TERM_PREFIX)})")
+        prefix = STATE_TERM_PREFIX[term]
+        names = [n for n in self.state_names if n.startswith(prefix)]
+        if not names:
+            raise ValueError(
+                f"embodiment '{self.name}' has no state names starting with '{prefix}' for "
+                f"state term '{term}'"
+            )
+        return names
+
+    def with_state_terms(self, terms: Sequence[str], extras: Sequence[str] = ()) -> Embodiment:
+        """The embodiment describing the state made of `terms` then `extras`."""
+        return self.with_state_names(state_names(self, terms, extras))
+
     def to_attrs(self) -> dict[str, Any]:
         return dict(self.spec)
+
+
+def state_names(
+    embodiment: Embodiment, terms: Sequence[str], extras: Sequence[str] = ()
+) -> list[str]:
+    """The names of a state made of `terms` (the embodiment's names of each) then the privileged
+    `extras` (`<extra>_<i>`). ValueError names an unknown term or extra."""
+    names: list[str] = []
+    for term in terms:
+        names += embodiment.term_names(term)
+    for extra in extras:
+        if extra not in PRIVILEGED_EXTRA_DIMS:
+            raise ValueError(
+                f"unknown privileged extra {extra!r} (known: {sorted(PRIVILEGED_EXTRA_DIMS)})"
+            )
+        names += [f"{extra}_{i}" for i in range(PRIVILEGED_EXTRA_DIMS[extra])]
+    return names
+
+
+def state_composition(names: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(terms, extras) whose concatenation gives a state with these names, the inverse of
+    `state_names`: `qpos_*`, `qvel_*`, `tcp_*` runs, then `<extra>_<i>` runs. ValueError for
+    names outside that convention."""
+    terms: list[str] = []
+    extras: list[str] = []
+    prefix_to_term = {prefix: term for term, prefix in STATE_TERM_PREFIX.items()}
+    i = 0
+    names = list(names)
+    while i < len(names):
+        name = names[i]
+        extra = next((e for e in PRIVILEGED_EXTRA_DIMS if name == f"{e}_0"), None)
+        if extra is not None:
+            n = PRIVILEGED_EXTRA_DIMS[extra]
+            expected = [f"{extra}_{k}" for k in range(n)]
+            if names[i : i + n] != expected:
+                raise ValueError(f"state names {names[i : i + n]} are not {expected}")
+            extras.append(extra)
+            i += n
+            continue
+        term = next((t for p, t in prefix_to_term.items() if name.startswith(p)), None)
+        if term is None or extras:
+            raise ValueError(
+                f"state name {name!r} (dim {i}) follows no known state term "
+                f"({sorted(STATE_TERM_PREFIX)}) or comes after a privileged extra; pass "
+                "state_terms / privileged_extras explicitly"
+            )
+        if term in terms:
+            raise ValueError(f"state term {term!r} appears twice (dim {i}, {name!r})")
+        terms.append(term)
+        prefix = STATE_TERM_PREFIX[term]
+        while i < len(names) and names[i].startswith(prefix):
+            i += 1
+    return terms, extras

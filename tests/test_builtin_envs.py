@@ -20,15 +20,12 @@ gym = pytest.importorskip("gymnasium")
 pytest.importorskip("mani_skill")
 torch = pytest.importorskip("torch")
 
+from geohat_data.robots.fetch import ARM_JOINTS  # noqa: E402
 from geohat_data.sim.envs import BUILTIN_ENV_IDS  # noqa: E402
 from geohat_data.sim.envs.drawer import DRAWER_TRAVEL  # noqa: E402
 from geohat_data.sim.experts import make_expert  # noqa: E402
 from geohat_data.sim.experts.base import Expert  # noqa: E402
-from geohat_data.sim.experts.scripted import (  # noqa: E402
-    ARM_JOINTS,
-    FetchArmKinematics,
-    ScriptedExpert,
-)
+from geohat_data.sim.experts.scripted import FetchArmKinematics, ScriptedExpert  # noqa: E402
 
 TASKS = ("pick", "place", "open", "close")
 EXTRA_SHAPES = {

@@ -22,9 +22,8 @@ import pytest
 from geohat_data.config import ConfigError
 from geohat_data.embodiment import Embodiment
 from geohat_data.geometry import pointmap_from_depth
+from geohat_data.robots import fetch
 from geohat_data.sources.maniskill_h5 import (
-    FETCH_JOINT_NAMES,
-    FETCH_VIRTUAL_BASE_JOINTS,
     H5ConvertError,
     convert_h5,
     iter_h5_episodes,
@@ -35,7 +34,7 @@ from tests.conftest import MANISKILL_STEPS_PER_EPISODE
 
 pytestmark = [pytest.mark.render, pytest.mark.slow]
 
-N_VIRTUAL = len(FETCH_VIRTUAL_BASE_JOINTS)
+N_VIRTUAL = fetch.NUM_VIRTUAL_JOINTS
 
 
 def _copy(src: Path, dst_dir: Path, stem: str = "copy") -> Path:
@@ -80,7 +79,7 @@ def test_state_is_joints_without_virtual_base_plus_base_frame_tcp(
 ) -> None:
     h5 = maniskill_recording_live["h5"]
     # The joint order the converter hard-codes is the live robot's.
-    assert maniskill_recording_live["joint_names"] == list(FETCH_JOINT_NAMES)
+    assert maniskill_recording_live["joint_names"] == list(fetch.JOINT_NAMES)
     stream = iter_h5_episodes(h5, keep_failed=True)
     assert stream.state_names == Embodiment.load("fetch_mshab").state_names
     episodes = list(stream)

@@ -13,6 +13,7 @@ import pytest
 import yaml
 
 from geohat_data.config import ConfigError, load_schema
+from geohat_data.embodiment import PRIVILEGED_EXTRA_DIMS, STATE_TERM_PREFIX
 from geohat_data.sim import tasks as tasks_mod
 from geohat_data.sim.mshab_env import (
     MSHABRequirementsError,
@@ -21,8 +22,6 @@ from geohat_data.sim.mshab_env import (
     require_mshab,
 )
 from geohat_data.sim.tasks import (
-    PRIVILEGED_EXTRA_DIMS,
-    STATE_TERM_PREFIX,
     TaskSpec,
     format_task_table,
     get_task,

@@ -36,7 +36,9 @@ from typing import Any
 
 import numpy as np
 
+from geohat_data.arrays import to_numpy
 from geohat_data.embodiment import Embodiment
+from geohat_data.robots import fetch
 from geohat_data.sim.observe import FrameRecorder
 from geohat_data.sim.runtime import (
     batch_flags,
@@ -48,7 +50,6 @@ from geohat_data.sim.runtime import (
     stop_workers,
     worker_messages,
 )
-from geohat_data.sim.tasks import PRIVILEGED_EXTRA_DIMS
 
 
 @dataclass(frozen=True)
@@ -59,9 +60,7 @@ class RolloutSpec:
     env_id: str
     env_kwargs: dict[str, Any]
     expert: dict[str, Any]
-    cameras: dict[str, str] = field(
-        default_factory=lambda: {"fetch_head": "head", "fetch_hand": "wrist"}
-    )
+    cameras: dict[str, str] = field(default_factory=lambda: dict(fetch.CAMERAS))
     state_terms: tuple[str, ...] = ("qpos", "qvel", "tcp_pose_wrt_base")
     privileged_extras: tuple[str, ...] = ()
     max_steps: int = 200
@@ -71,7 +70,7 @@ class RolloutSpec:
     # Reset the whole batch at once, after every env ran max_steps (MS-HAB).
     full_resets: bool = False
     zero_head_actions: bool = False
-    head_action_dims: tuple[int, ...] = (8, 9)
+    head_action_dims: tuple[int, ...] = fetch.HEAD_ACTION_DIMS
     embodiment: str = "fetch_mshab"
     setup_modules: tuple[str, ...] = ("geohat_data.sim.envs",)
     # "module:function(spec, num_envs) -> env"; MS-HAB tasks use mshab_env.make_collect_env.
@@ -183,12 +182,10 @@ def rollout_spec_for_task(
 
 
 def spec_embodiment(spec: RolloutSpec) -> Embodiment:
-    """The dataset embodiment: the base one, with names for the privileged extras appended."""
-    base = Embodiment.load(spec.embodiment)
-    names = list(base.state_names)
-    for term in spec.privileged_extras:
-        names.extend(f"{term}_{i}" for i in range(PRIVILEGED_EXTRA_DIMS[term]))
-    return base.with_state_names(names)
+    """The dataset embodiment: the task's, describing the state the spec records."""
+    return Embodiment.load(spec.embodiment).with_state_terms(
+        spec.state_terms, spec.privileged_extras
+    )
 
 
 def make_planner(spec: RolloutSpec, exclude: Iterable[Any] = ()) -> Any:
@@ -204,9 +201,7 @@ def _numpy_tree(x: Any) -> Any:
     """A (nested) info dict with every leaf as numpy (one device-to-host copy per leaf)."""
     if isinstance(x, Mapping):
         return {k: _numpy_tree(v) for k, v in x.items()}
-    if hasattr(x, "detach"):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
+    return to_numpy(x)
 
 
 def _row(tree: Any, i: int, n: int) -> Any:

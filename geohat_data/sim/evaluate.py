@@ -137,15 +137,15 @@ def _video_frame(
     obs: dict[str, Any], i: int, cameras: dict[str, str], scale: float, max_depth_m: float
 ) -> np.ndarray:
     """One video frame of env i: per camera, RGB and depth (colour-mapped), side by side."""
+    from geohat_data.arrays import to_numpy
     from geohat_data.geometry import pointmap_from_depth
-    from geohat_data.sim.policy_input import _numpy
     from geohat_data.view import depth_colors
 
     tiles = []
     for uid in cameras:
-        rgb = _numpy(obs["sensor_data"][uid]["rgb"])[i]
-        depth = _numpy(obs["sensor_data"][uid]["depth"])[i]
-        K = _numpy(obs["sensor_param"][uid]["intrinsic_cv"])[i]
+        rgb = to_numpy(obs["sensor_data"][uid]["rgb"])[i]
+        depth = to_numpy(obs["sensor_data"][uid]["depth"])[i]
+        K = to_numpy(obs["sensor_param"][uid]["intrinsic_cv"])[i]
         pm, valid = pointmap_from_depth(depth, K, scale=scale, max_depth_m=max_depth_m)
         tiles += [rgb, depth_colors(pm[None], valid[None], scale, max_depth_m)[0]]
     return np.concatenate(tiles, axis=1).repeat(2, axis=0).repeat(2, axis=1)

@@ -12,20 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from geohat_data.embodiment import Embodiment
+from geohat_data.arrays import to_numpy
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, pointmap_from_depth
-
-# Fetch's qpos/qvel in ManiSkill start with three virtual base joints (x, y, yaw) that MS-HAB
-# removes from what it records.
-FETCH_VIRTUAL_JOINTS = 3
-FETCH_DOF = 15
-
-
-def _np(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
+from geohat_data.robots import fetch
 
 
 def state_from_obs(obs: dict[str, Any], terms: list[str], extras: list[str]) -> np.ndarray:
@@ -34,26 +24,19 @@ def state_from_obs(obs: dict[str, Any], terms: list[str], extras: list[str]) -> 
     parts = []
     for term in [*terms, *extras]:
         if term in ("qpos", "qvel"):
-            x = _np(obs["agent"][term])
-            if x.shape[-1] == FETCH_DOF:
-                x = x[..., FETCH_VIRTUAL_JOINTS:]
+            x = to_numpy(obs["agent"][term])
+            # ManiSkill's full Fetch qpos / qvel start with the virtual base joints, which
+            # MS-HAB drops from what it records.
+            if x.shape[-1] == fetch.DOF:
+                x = x[..., fetch.NUM_VIRTUAL_JOINTS :]
         else:
             if term not in obs.get("extra", {}):
                 raise KeyError(
                     f"observation has no extra/{term} (has: {sorted(obs.get('extra', {}))})"
                 )
-            x = _np(obs["extra"][term])
+            x = to_numpy(obs["extra"][term])
         parts.append(x.reshape(x.shape[0], -1).astype(np.float32))
     return np.concatenate(parts, axis=1)
-
-
-def state_names_for(embodiment: Embodiment, obs: dict[str, Any], extras: list[str]) -> list[str]:
-    """The embodiment's state names plus `<term>_<i>` for each privileged extra."""
-    names = list(embodiment.state_names)
-    for term in extras:
-        dim = int(np.prod(_np(obs["extra"][term]).shape[1:]))
-        names.extend(f"{term}_{i}" for i in range(dim))
-    return names
 
 
 @dataclass
@@ -106,9 +89,9 @@ class FrameRecorder:
             if uid not in sensors:
                 raise KeyError(f"observation has no sensor_data/{uid} (has: {sorted(sensors)})")
             images[uid] = (
-                _np(sensors[uid]["rgb"]),
-                _np(sensors[uid]["depth"]),
-                _np(params[uid]["intrinsic_cv"]),
+                to_numpy(sensors[uid]["rgb"]),
+                to_numpy(sensors[uid]["depth"]),
+                to_numpy(params[uid]["intrinsic_cv"]),
             )
         for i in env_ids:
             i = int(i)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from geohat_data.arrays import to_numpy
 from geohat_data.dataset import Normalizer
 from geohat_data.geometry import (
     MAX_DEPTH_M,
@@ -27,46 +28,6 @@ from geohat_data.geometry import (
     pointmap_from_depth,
 )
 from geohat_data.sim.observe import state_from_obs
-from geohat_data.sim.tasks import PRIVILEGED_EXTRA_DIMS, STATE_TERM_PREFIX
-
-# Fetch's sensor uids as the dataset names them (the built-in and MS-HAB tasks' `cameras`).
-DEFAULT_CAMERAS = {"fetch_head": "head", "fetch_hand": "wrist"}
-
-
-def state_layout(state_names: Sequence[str]) -> tuple[list[str], list[str]]:
-    """(state terms, privileged extras) whose concatenation by `observe.state_from_obs` yields a
-    state with these names, following the names' convention (`qpos_*`, `qvel_*`, `tcp_*`, then
-    `<extra>_<i>`). Raises ValueError for names outside that convention."""
-    terms: list[str] = []
-    extras: list[str] = []
-    prefix_to_term = {prefix: term for term, prefix in STATE_TERM_PREFIX.items()}
-    i = 0
-    names = list(state_names)
-    while i < len(names):
-        name = names[i]
-        extra = next((e for e in PRIVILEGED_EXTRA_DIMS if name == f"{e}_0"), None)
-        if extra is not None:
-            n = PRIVILEGED_EXTRA_DIMS[extra]
-            expected = [f"{extra}_{k}" for k in range(n)]
-            if names[i : i + n] != expected:
-                raise ValueError(f"state names {names[i : i + n]} are not {expected}")
-            extras.append(extra)
-            i += n
-            continue
-        term = next((t for p, t in prefix_to_term.items() if name.startswith(p)), None)
-        if term is None or extras:
-            raise ValueError(
-                f"state name {name!r} (dim {i}) follows no known state term "
-                f"({sorted(STATE_TERM_PREFIX)}) or comes after a privileged extra; pass "
-                "state_terms / privileged_extras explicitly"
-            )
-        if term in terms:
-            raise ValueError(f"state term {term!r} appears twice (dim {i}, {name!r})")
-        terms.append(term)
-        prefix = STATE_TERM_PREFIX[term]
-        while i < len(names) and names[i].startswith(prefix):
-            i += 1
-    return terms, extras
 
 
 def quantize_pointmap(pointmap: np.ndarray, scale: float) -> np.ndarray:
@@ -74,12 +35,6 @@ def quantize_pointmap(pointmap: np.ndarray, scale: float) -> np.ndarray:
     numcodecs' FixedScaleOffset (offset 0) encoding then decoding, so values match bit for bit."""
     q = np.around(pointmap * np.float32(scale)).astype(np.int16)
     return (q / scale).astype(np.float32)
-
-
-def _numpy(x: Any) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 @dataclass
@@ -141,11 +96,11 @@ class ObservationConverter:
         for uid, name in self.cameras.items():
             if uid not in sensors:
                 raise KeyError(f"observation has no sensor_data/{uid} (has: {sorted(sensors)})")
-            rgb = _numpy(sensors[uid]["rgb"])[sel]
-            depth = _numpy(sensors[uid]["depth"])[sel]
+            rgb = to_numpy(sensors[uid]["rgb"])[sel]
+            depth = to_numpy(sensors[uid]["depth"])[sel]
             if depth.ndim == 4:
                 depth = depth[..., 0]
-            K = _numpy(params[uid]["intrinsic_cv"]).astype(np.float32)
+            K = to_numpy(params[uid]["intrinsic_cv"]).astype(np.float32)
             K = np.broadcast_to(K, (state.shape[0], 3, 3))[sel] if K.ndim == 3 else K
             if self.perturbs:
                 depth = np.stack(
@@ -170,15 +125,15 @@ class ObservationConverter:
             rgb_c = np.ascontiguousarray(
                 rgb[:, top : top + c, left : left + c, :].transpose(0, 3, 1, 2)
             )
-            im = torch.from_numpy(rgb_c.astype(np.uint8, copy=False))
+            im = torch.fromto_numpy(rgb_c.astype(np.uint8, copy=False))
             if self.rgb_dtype == "float32":
                 im = torch.div(im, 255.0)
             out["rgb"][name] = im
-            out["pointmap"][name] = torch.from_numpy(
+            out["pointmap"][name] = torch.fromto_numpy(
                 np.ascontiguousarray(pm[:, top : top + c, left : left + c])
             )
-            out["pointmap_valid"][name] = torch.from_numpy(
+            out["pointmap_valid"][name] = torch.fromto_numpy(
                 np.ascontiguousarray(valid[:, top : top + c, left : left + c])
             )
-        out["state"] = torch.from_numpy(np.ascontiguousarray(state[sel]))
+        out["state"] = torch.fromto_numpy(np.ascontiguousarray(state[sel]))
         return out

@@ -172,9 +172,9 @@ def batch_flags(x: Any, n: int) -> Any:
     """(n,) numpy bool from a per-env flag (torch tensor on any device, array or scalar)."""
     import numpy as np
 
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.broadcast_to(np.asarray(x, dtype=bool).reshape(-1), (n,)).copy()
+    from geohat_data.arrays import to_numpy
+
+    return np.broadcast_to(to_numpy(x, dtype=bool).reshape(-1), (n,)).copy()
 
 
 # ------------------------------------------------------------------- worker processes

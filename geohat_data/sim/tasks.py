@@ -46,7 +46,7 @@ from geohat_data.config import (
     load_schema,
     validate_against,
 )
-from geohat_data.embodiment import Embodiment
+from geohat_data.embodiment import Embodiment, state_names
 from geohat_data.resources import pipelines_dir
 
 SCHEMA = "task"
@@ -54,13 +54,6 @@ TASKS_PATH_ENV = "GEOHAT_TASKS_PATH"
 ASSET_DIR_ENV = "MS_ASSET_DIR"
 CHECKPOINTS_ENV = "GEOHAT_MSHAB_CHECKPOINTS"
 TASK_FILE_SUFFIXES = (".yaml", ".yml", ".json")
-
-# Which embodiment state names make up a state term (the embodiment's naming convention, as in
-# the h5 conversion).
-STATE_TERM_PREFIX = {"qpos": "qpos_", "qvel": "qvel_", "tcp_pose_wrt_base": "tcp_"}
-# MS-HAB's obs/extra terms (REFERENCE.md section 2): obj pose xyz + wxyz, goal xyz, grasp flag.
-# Dataset names: <term>_<i>.
-PRIVILEGED_EXTRA_DIMS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3, "is_grasped": 1}
 
 _COMMON_PLACEHOLDERS = ("asset_dir", "checkpoint_root", "name", "subtask", "target")
 _MSHAB_PLACEHOLDERS = ("task", "split")
@@ -383,19 +376,12 @@ def _state_names(spec: Mapping[str, Any], where: str) -> tuple[str, ...]:
         embodiment = _embodiment(spec["embodiment"])
     except ConfigError as exc:
         raise ConfigError(f"{where}: at embodiment: {exc}") from None
-    names: list[str] = []
-    for term in spec["state"]["terms"]:
-        prefix = STATE_TERM_PREFIX[term]
-        term_names = [n for n in embodiment.state_names if n.startswith(prefix)]
-        if not term_names:
-            raise ConfigError(
-                f"{where}: at state/terms: embodiment '{embodiment.name}' has no state names "
-                f"starting with '{prefix}' for term '{term}'"
-            )
-        names += term_names
-    for extra in spec["state"]["privileged_extras"]:
-        names += [f"{extra}_{i}" for i in range(PRIVILEGED_EXTRA_DIMS[extra])]
-    return tuple(names)
+    try:
+        return tuple(
+            state_names(embodiment, spec["state"]["terms"], spec["state"]["privileged_extras"])
+        )
+    except ValueError as exc:
+        raise ConfigError(f"{where}: at state/terms: {exc}") from None
 
 
 # -------------------------------------------------------------------------------- loading

@@ -26,39 +26,15 @@ import h5py
 import numpy as np
 
 from geohat_data.config import ConfigError, load_file, resolve_pipeline, validate_against
-from geohat_data.embodiment import Embodiment
+from geohat_data.embodiment import PRIVILEGED_EXTRA_DIMS, Embodiment, state_names
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.geometry import pointmap_from_depth
+from geohat_data.robots import fetch
 
 SOURCE_NAME = "maniskill_h5"
 DEFAULT_CONFIG = "maniskill_h5"
 OPTIONS_SCHEMA = "h5_convert"
 
-# ManiSkill's Fetch joint order (`agent.robot.get_active_joints()`); the first three are the
-# virtual x / y / yaw chain that moves the base. MS-HAB recordings already dropped them.
-FETCH_JOINT_NAMES = (
-    "root_x_axis_joint",
-    "root_y_axis_joint",
-    "root_z_rotation_joint",
-    "torso_lift_joint",
-    "head_pan_joint",
-    "shoulder_pan_joint",
-    "head_tilt_joint",
-    "shoulder_lift_joint",
-    "upperarm_roll_joint",
-    "elbow_flex_joint",
-    "forearm_roll_joint",
-    "wrist_flex_joint",
-    "wrist_roll_joint",
-    "r_gripper_finger_joint",
-    "l_gripper_finger_joint",
-)
-FETCH_VIRTUAL_BASE_JOINTS = FETCH_JOINT_NAMES[:3]
-_R_FINGER = FETCH_JOINT_NAMES.index("r_gripper_finger_joint")
-_L_FINGER = FETCH_JOINT_NAMES.index("l_gripper_finger_joint")
-
-# Which embodiment state names belong to which state term.
-_TERM_NAME_PREFIX = {"qpos": "qpos_", "qvel": "qvel_", "tcp_pose_wrt_base": "tcp_"}
 # Control modes whose normalized actions each embodiment describes.
 _EMBODIMENT_CONTROL_MODE = {"fetch_mshab": "pd_joint_delta_pos"}
 # ManiSkill articulation state rows: root pose (p 3, q 4), root linear + angular velocity (6),
@@ -188,84 +164,6 @@ class H5ConvertReport:
         return "\n".join(lines)
 
 
-# ------------------------------------------------------------------------------- pose math
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) wxyz quaternions."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate (..., 3) vectors by (..., 4) unit wxyz quaternions."""
-    w, xyz = q[..., :1], q[..., 1:]
-    t = 2.0 * np.cross(xyz, v)
-    return v + w * t + np.cross(xyz, t)
-
-
-def _normalize_quat(q: np.ndarray) -> np.ndarray:
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def fetch_base_pose_world(
-    root_pose: np.ndarray, qpos_full: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """World pose of Fetch's `base_link`: the articulation root pose composed with the virtual
-    x / y prismatic and yaw joints (qpos[0:3]; their URDF origins are identity).
-
-    root_pose: (T, 7) p + wxyz q; qpos_full: (T, 15). Returns (p (T, 3), q (T, 4)).
-    """
-    root_p = root_pose[:, :3].astype(np.float64)
-    root_q = _normalize_quat(root_pose[:, 3:7].astype(np.float64))
-    x_m, y_m, yaw_rad = (qpos_full[:, i].astype(np.float64) for i in range(3))
-    local_p = np.stack([x_m, y_m, np.zeros_like(x_m)], axis=-1)
-    half = 0.5 * yaw_rad
-    yaw_q = np.stack(
-        [np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)], axis=-1
-    )
-    return root_p + _quat_rotate(root_q, local_p), _quat_mul(root_q, yaw_q)
-
-
-def fetch_tcp_wrt_base_from_world(
-    tcp_pose_world: np.ndarray,
-    root_pose: np.ndarray,
-    qpos_full: np.ndarray,
-) -> np.ndarray:
-    """MS-HAB's `tcp_pose_wrt_base` (= base_link.pose.inv() * gripper_link.pose) from what a
-    ManiSkill Fetch env records as `extra/tcp_pose`.
-
-    ManiSkill's `agent.tcp_pose` for Fetch is the midpoint of the two finger links (with their
-    averaged quaternion), not `agent.tcp` (gripper_link) that MS-HAB uses. The fingers slide
-    along gripper_link's y axis from +-0.015425 m (URDF), so the midpoint sits
-    (q_r - q_l) / 2 along that axis off gripper_link, with the same orientation; undoing that
-    offset makes both sources mean the same link. Returns (T, 7) float32, xyz + wxyz, w >= 0.
-    """
-    mid_p = tcp_pose_world[:, :3].astype(np.float64)
-    tcp_q = _normalize_quat(tcp_pose_world[:, 3:7].astype(np.float64))
-    offset_m = 0.5 * (qpos_full[:, _R_FINGER] - qpos_full[:, _L_FINGER]).astype(np.float64)
-    zeros = np.zeros_like(offset_m)
-    gripper_p = mid_p - _quat_rotate(tcp_q, np.stack([zeros, offset_m, zeros], axis=-1))
-    base_p, base_q = fetch_base_pose_world(root_pose, qpos_full)
-    inv_q = _quat_conj(base_q)
-    rel_p = _quat_rotate(inv_q, gripper_p - base_p)
-    rel_q = _normalize_quat(_quat_mul(inv_q, tcp_q))
-    # q and -q are the same rotation; one hemisphere keeps the state continuous for learning.
-    rel_q = np.where(rel_q[:, :1] < 0, -rel_q, rel_q)
-    return np.concatenate([rel_p, rel_q], axis=-1).astype(np.float32)
-
-
 # -------------------------------------------------------------------------------- the file
 def sidecar_path(h5_path: str | Path) -> Path:
     """The json RecordEpisode writes beside the h5 (same stem)."""
@@ -390,24 +288,21 @@ class H5EpisodeStream:
                 f"'{self.embodiment.name}' describes '{expected}' actions"
             )
 
-    def _term_names(self, term: str) -> list[str]:
-        prefix = _TERM_NAME_PREFIX[term]
-        return [n for n in self.embodiment.state_names if n.startswith(prefix)]
-
     def _state_names(self, group: h5py.Group) -> list[str]:
-        names: list[str] = []
-        for term in self.options.state_terms:
-            term_names = self._term_names(term)
-            if not term_names:
-                raise H5ConvertError(
-                    f"embodiment '{self.embodiment.name}' has no state names starting with "
-                    f"'{_TERM_NAME_PREFIX[term]}' for state term '{term}'"
-                )
-            names.extend(term_names)
+        try:
+            names = state_names(
+                self.embodiment, self.options.state_terms, self.options.privileged_extras
+            )
+        except ValueError as exc:
+            raise H5ConvertError(str(exc)) from None
         for term in self.options.privileged_extras:
             ds = self._extra_dataset(group, group.name.strip("/"), term)
             width = int(np.prod(ds.shape[1:], dtype=np.int64))
-            names.extend(f"{term}_{i}" for i in range(width))
+            if width != PRIVILEGED_EXTRA_DIMS[term]:
+                raise H5ConvertError(
+                    f"{self.path}: {group.name}/obs/extra/{term} has {width} values per step; "
+                    f"the state term has {PRIVILEGED_EXTRA_DIMS[term]}"
+                )
         return names
 
     # ----------------------------------------------------------------------- h5 access
@@ -556,7 +451,7 @@ class H5EpisodeStream:
             return None
         qpos_full = np.asarray(qpos_ds[:n], dtype=np.float32)
         qvel_full = np.asarray(qvel_ds[:n], dtype=np.float32)
-        n_joints = len(self._term_names("qpos"))
+        n_joints = len(self.embodiment.term_names("qpos"))
         qpos = self._drop_virtual(qpos_full, n_joints, key, "obs/agent/qpos")
         qvel = self._drop_virtual(qvel_full, n_joints, key, "obs/agent/qvel")
         tcp_source = None
@@ -709,12 +604,12 @@ class H5EpisodeStream:
     def _drop_virtual(self, q: np.ndarray, n_joints: int, key: str, rel: str) -> np.ndarray:
         if q.shape[1] == n_joints:
             return q
-        if q.shape[1] == n_joints + len(FETCH_VIRTUAL_BASE_JOINTS):
-            return q[:, len(FETCH_VIRTUAL_BASE_JOINTS) :]
+        if q.shape[1] == n_joints + fetch.NUM_VIRTUAL_JOINTS:
+            return q[:, fetch.NUM_VIRTUAL_JOINTS :]
         raise H5ConvertError(
             f"{self._where(key, rel)} has {q.shape[1]} joints; embodiment "
             f"'{self.embodiment.name}' has {n_joints} (or {n_joints + 3} with Fetch's virtual "
-            f"base joints {list(FETCH_VIRTUAL_BASE_JOINTS)})"
+            f"base joints {list(fetch.VIRTUAL_BASE_JOINTS)})"
         )
 
     def _tcp_wrt_base(
@@ -734,14 +629,14 @@ class H5EpisodeStream:
                 f"{self._where(key, 'obs/extra')}: neither tcp_pose_wrt_base nor tcp_pose "
                 f"recorded (has {have})"
             )
-        if qpos_full.shape[1] != len(FETCH_JOINT_NAMES):
+        if qpos_full.shape[1] != fetch.DOF:
             raise H5ConvertError(
                 f"{self._where(key, 'obs/agent/qpos')}: obs/extra/tcp_pose is in the world frame "
-                f"and moving it into the base frame needs Fetch's {len(FETCH_JOINT_NAMES)} joints "
+                f"and moving it into the base frame needs Fetch's {fetch.DOF} joints "
                 f"including the virtual base joints; got {qpos_full.shape[1]}"
             )
         tcp_ds = group["obs/extra/tcp_pose"]
-        robot = self._robot_state_key(group, key, len(FETCH_JOINT_NAMES))
+        robot = self._robot_state_key(group, key, fetch.DOF)
         state_ds = group[f"env_states/articulations/{robot}"]
         if tcp_ds.shape[0] != obs_rows or state_ds.shape[0] != obs_rows:
             self.report._skip(
@@ -751,7 +646,7 @@ class H5EpisodeStream:
             )
             return None, ""
         root_pose = np.asarray(state_ds[:n, :7], dtype=np.float64)
-        tcp = fetch_tcp_wrt_base_from_world(np.asarray(tcp_ds[:n]), root_pose, qpos_full)
+        tcp = fetch.tcp_wrt_base_from_world(np.asarray(tcp_ds[:n]), root_pose, qpos_full)
         return tcp, f"obs/extra/tcp_pose (world) + env_states/articulations/{robot} root pose"
 
     # ----------------------------------------------------------------------- lifetime

@@ -30,12 +30,9 @@ import numpy as np
 import torch
 
 from geohat_data.dataset import Normalizer
-from geohat_data.embodiment import Embodiment
-from geohat_data.sim.policy_input import (
-    DEFAULT_CAMERAS,
-    ObservationConverter,
-    state_layout,
-)
+from geohat_data.embodiment import Embodiment, state_composition
+from geohat_data.robots import fetch
+from geohat_data.sim.policy_input import ObservationConverter
 
 CHECKPOINT_KEY = "geohat"
 _POLICY_PREFIX = "policy."
@@ -227,7 +224,7 @@ class RunnablePolicy:
         """An ObservationConverter for this policy: env sensor uid -> camera name (default
         Fetch's, restricted to the policy's cameras in its order), state terms from the stored
         state names unless given."""
-        mapping = dict(cameras) if cameras is not None else dict(DEFAULT_CAMERAS)
+        mapping = dict(cameras) if cameras is not None else dict(fetch.CAMERAS)
         by_name = {name: uid for uid, name in mapping.items()}
         missing = [c for c in self.camera_names if c not in by_name]
         if missing:
@@ -237,7 +234,7 @@ class RunnablePolicy:
             )
         ordered = {by_name[c]: c for c in self.camera_names}
         if state_terms is None or privileged_extras is None:
-            terms, extras = state_layout(self.state_names)
+            terms, extras = state_composition(self.state_names)
             state_terms = terms if state_terms is None else state_terms
             privileged_extras = extras if privileged_extras is None else privileged_extras
         pm = self.meta.get("pointmap", {})

@@ -24,6 +24,9 @@ from mani_skill.utils.building.ground import build_ground
 from mani_skill.utils.structs import Actor, Link, Pose
 from mani_skill.utils.structs.types import SimConfig
 
+from geohat_data.arrays import to_numpy
+from geohat_data.pose import pose_array, pose_inv, pose_mul, quat_axis, transform_points
+
 # Group-2 collision bit shared by all links of a built cabinet (self collisions off) and by the
 # ground (so the cabinet never touches the floor), as ManiSkill's own drawer task does.
 CABINET_COLLISION_BIT = 29
@@ -207,12 +210,12 @@ class GeoHATSubtaskEnv(BaseEnv):
         float64 numpy (num_envs, ...) arrays: ManiSkill's per-call torch pose math cost several
         milliseconds per step on CPU, more than the physics."""
         agent = self.agent
-        base = _pose_np(agent.base_link.pose)
-        f1 = _pose_np(agent.finger1_link.pose)
-        f2 = _pose_np(agent.finger2_link.pose)
-        gripper = _pose_np(agent.tcp.pose)
-        obj = _pose_np(self.task_object_pose())
-        goal = _np(self.task_goal_pos())
+        base = pose_array(agent.base_link.pose)
+        f1 = pose_array(agent.finger1_link.pose)
+        f2 = pose_array(agent.finger2_link.pose)
+        gripper = pose_array(agent.tcp.pose)
+        obj = pose_array(self.task_object_pose())
+        goal = to_numpy(self.task_goal_pos())
         # Fetch.tcp_pose: the mean of the finger poses (MS-HAB's ee_rest uses this one).
         tcp_p = 0.5 * (f1[:, :3] + f2[:, :3])
         snap = {
@@ -223,14 +226,14 @@ class GeoHATSubtaskEnv(BaseEnv):
             "gripper": gripper,
             "obj": obj,
             "goal": goal,
-            "qpos": _np(agent.robot.get_qpos()),
-            "qvel": _np(agent.robot.get_qvel()),
+            "qpos": to_numpy(agent.robot.get_qpos()),
+            "qvel": to_numpy(agent.robot.get_qvel()),
         }
-        base_inv = _pose_inv(base)
-        snap["gripper_wrt_base"] = _pose_mul(base_inv, gripper)
-        snap["obj_wrt_base"] = _pose_mul(base_inv, obj)
-        snap["goal_wrt_base"] = _transform_points(base_inv, goal)
-        snap["tcp_p_wrt_base"] = _transform_points(base_inv, tcp_p)
+        base_inv = pose_inv(base)
+        snap["gripper_wrt_base"] = pose_mul(base_inv, gripper)
+        snap["obj_wrt_base"] = pose_mul(base_inv, obj)
+        snap["goal_wrt_base"] = transform_points(base_inv, goal)
+        snap["tcp_p_wrt_base"] = transform_points(base_inv, tcp_p)
         self._snap = snap
         return snap
 
@@ -238,11 +241,11 @@ class GeoHATSubtaskEnv(BaseEnv):
         """Fetch.is_grasping(target, min_force=0.5, max_angle=GRASP_MAX_ANGLE) with the finger
         poses of the snapshot."""
         agent = self.agent
-        left = _np(self.scene.get_pairwise_contact_forces(agent.finger1_link, target))
-        right = _np(self.scene.get_pairwise_contact_forces(agent.finger2_link, target))
+        left = to_numpy(self.scene.get_pairwise_contact_forces(agent.finger1_link, target))
+        right = to_numpy(self.scene.get_pairwise_contact_forces(agent.finger2_link, target))
         # Directions in which the fingers open: -y of the left finger, +y of the right one.
-        l_dir = -_quat_axis(snap["f1"][:, 3:], 1)
-        r_dir = _quat_axis(snap["f2"][:, 3:], 1)
+        l_dir = -quat_axis(snap["f1"][:, 3:], 1)
+        r_dir = quat_axis(snap["f2"][:, 3:], 1)
         ok = np.ones(self.num_envs, dtype=bool)
         for force, direction in ((left, l_dir), (right, r_dir)):
             norm = np.linalg.norm(force, axis=1)
@@ -257,18 +260,20 @@ class GeoHATSubtaskEnv(BaseEnv):
         the looser joint tolerance over torso, head and arm; otherwise the tight one plus the
         torso within 1 cm."""
         qpos, qvel = snap["qpos"], snap["qvel"]
-        rest = _np(self.rest_qpos)
+        rest = to_numpy(self.rest_qpos)
         ee_dist = np.linalg.norm(snap["tcp_p_wrt_base"] - np.asarray(EE_REST_POS_WRT_BASE), axis=1)
         dist = np.abs(qpos[:, 3:-2] - rest[3:-2])
         if grasping:
             robot_rest = np.all(dist < ROBOT_REST_TOL_GRASPING, axis=1)
         else:
-            robot_rest = np.all(dist[:, 1:] < ROBOT_REST_TOL, axis=1) & (dist[:, 0] < TORSO_REST_TOL)
+            robot_rest = np.all(dist[:, 1:] < ROBOT_REST_TOL, axis=1) & (
+                dist[:, 0] < TORSO_REST_TOL
+            )
         # MS-HAB compares signed velocities (so any negative one passes); magnitudes are meant.
         is_static = np.all(np.abs(qvel[:, 3:-2]) <= STATIC_QVEL, axis=1) & np.all(
             np.abs(qvel[:, :3]) <= STATIC_BASE_QVEL, axis=1
         )
-        force_ok = _np(self.robot_cumulative_force) < self.force_limit
+        force_ok = to_numpy(self.robot_cumulative_force) < self.force_limit
         return {
             "ee_rest": ee_dist <= EE_REST_THRESH,
             "robot_rest": robot_rest,
@@ -287,7 +292,7 @@ class GeoHATSubtaskEnv(BaseEnv):
         snap = self._take_snapshot()
         is_grasped = self._is_grasping(self.grasp_target(), snap)
         checkers = self._rest_checkers(snap, grasping=self.subtask == "pick")
-        task_ok, extra = self._task_success(snap, _np(is_grasped))
+        task_ok, extra = self._task_success(snap, to_numpy(is_grasped))
         checkers.update(extra)
         success = (
             task_ok
@@ -331,7 +336,7 @@ class GeoHATSubtaskEnv(BaseEnv):
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict) -> torch.Tensor:
         """Staged dense reward in [0, 5] (5 on success), from `_dense_reward` of the task."""
         reward = torch.as_tensor(
-            self._dense_reward(self._snap, {k: _np(v) for k, v in info.items()}),
+            self._dense_reward(self._snap, {k: to_numpy(v) for k, v in info.items()}),
             dtype=torch.float32,
             device=self.device,
         )
@@ -347,67 +352,6 @@ class GeoHATSubtaskEnv(BaseEnv):
         return self.compute_dense_reward(obs=obs, action=action, info=info) / 5.0
 
 
-def _reach(distance: np.ndarray) -> np.ndarray:
+def reach_reward(distance: np.ndarray) -> np.ndarray:
     """1 at distance 0, decaying with a 0.2 m scale (the usual ManiSkill shaping)."""
     return 1.0 - np.tanh(5.0 * distance)
-
-
-# ---------------------------------------------------------------------- numpy pose math
-def _np(x: Any) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
-def _pose_np(pose: Pose) -> np.ndarray:
-    """(b, 7) float64 xyz + wxyz of a batched ManiSkill Pose."""
-    return _np(pose.raw_pose).astype(np.float64).reshape(-1, 7)
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    out = np.empty_like(a)
-    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross costs ~100 us per call on (b, 3) arrays; this is a few us.
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v (b, 3) by unit quaternions q (b, 4, wxyz)."""
-    w, u = q[:, :1], q[:, 1:]
-    t = 2.0 * _cross(u, v)
-    return v + w * t + _cross(u, t)
-
-
-def _quat_axis(q: np.ndarray, axis: int) -> np.ndarray:
-    """The rotated unit `axis` (0 = x, 1 = y, 2 = z) of quaternions q (b, 4)."""
-    e = np.zeros((q.shape[0], 3))
-    e[:, axis] = 1.0
-    return _quat_rotate(q, e)
-
-
-def _pose_inv(pose: np.ndarray) -> np.ndarray:
-    q_inv = pose[:, 3:] * np.array([1.0, -1.0, -1.0, -1.0])
-    return np.concatenate([-_quat_rotate(q_inv, pose[:, :3]), q_inv], axis=1)
-
-
-def _pose_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.concatenate(
-        [a[:, :3] + _quat_rotate(a[:, 3:], b[:, :3]), _quat_mul(a[:, 3:], b[:, 3:])], axis=1
-    )
-
-
-def _transform_points(pose: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return pose[:, :3] + _quat_rotate(pose[:, 3:], p)

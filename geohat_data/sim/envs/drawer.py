@@ -29,14 +29,9 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Articulation, Link, Pose
 
-from geohat_data.sim.envs.common import (
-    CABINET_COLLISION_BIT,
-    GeoHATSubtaskEnv,
-    _np,
-    _pose_np,
-    _reach,
-    _transform_points,
-)
+from geohat_data.arrays import to_numpy
+from geohat_data.pose import pose_array, transform_points
+from geohat_data.sim.envs.common import CABINET_COLLISION_BIT, GeoHATSubtaskEnv, reach_reward
 
 CABINET_DEPTH = 0.45
 CABINET_HALF_WIDTH = 0.35
@@ -179,7 +174,7 @@ class _DrawerEnv(GeoHATSubtaskEnv):
         `opening` (m)."""
         local = np.tile(np.asarray(HANDLE_POS, dtype=np.float64), (self.num_envs, 1))
         local[:, 0] -= opening  # the drawer slides out along the cabinet's -x
-        return _transform_points(_pose_np(self.cabinet.pose), local)
+        return transform_points(pose_array(self.cabinet.pose), local)
 
     def task_object_pose(self) -> Pose:
         return self.handle_link.pose
@@ -188,13 +183,13 @@ class _DrawerEnv(GeoHATSubtaskEnv):
         return self.handle_link
 
     def _open_fraction(self) -> np.ndarray:
-        return _np(self.drawer_qpos()).astype(np.float64) / DRAWER_TRAVEL
+        return to_numpy(self.drawer_qpos()).astype(np.float64) / DRAWER_TRAVEL
 
     def _dense_reward(self, snap: dict[str, np.ndarray], info: dict[str, np.ndarray]) -> np.ndarray:
-        reach = _reach(np.linalg.norm(snap["obj"][:, :3] - snap["tcp_p"], axis=1))
+        reach = reach_reward(np.linalg.norm(snap["obj"][:, :3] - snap["tcp_p"], axis=1))
         done = info["drawer_done"].astype(np.float64)
         progress = self._progress(info["open_fraction"])
-        return reach * (1.0 - done) + 2.0 * progress + done * (1.0 + _reach(info["ee_rest_dist"]))
+        return reach * (1.0 - done) + 2.0 * progress + done * (1.0 + reach_reward(info["ee_rest_dist"]))
 
     def _progress(self, open_fraction: np.ndarray) -> np.ndarray:
         raise NotImplementedError

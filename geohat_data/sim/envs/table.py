@@ -27,7 +27,7 @@ from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor, Pose
 
-from geohat_data.sim.envs.common import GeoHATSubtaskEnv, _reach
+from geohat_data.sim.envs.common import GeoHATSubtaskEnv, reach_reward
 
 TABLE_HEIGHT = 0.72
 TABLE_TOP_THICKNESS = 0.04
@@ -138,9 +138,9 @@ class GeoHATPickCubeEnv(_TableCubeEnv):
         return is_grasped, {"cube_lifted": lifted}
 
     def _dense_reward(self, snap: dict[str, np.ndarray], info: dict[str, np.ndarray]) -> np.ndarray:
-        reach = _reach(np.linalg.norm(snap["obj"][:, :3] - snap["tcp_p"], axis=1))
+        reach = reach_reward(np.linalg.norm(snap["obj"][:, :3] - snap["tcp_p"], axis=1))
         grasped = info["is_grasped"].astype(np.float64)
-        return reach + grasped * (1.0 + 2.0 * _reach(info["ee_rest_dist"]))
+        return reach + grasped * (1.0 + 2.0 * reach_reward(info["ee_rest_dist"]))
 
 
 @register_env("GeoHAT-PlaceCube-v0", max_episode_steps=MAX_EPISODE_STEPS)
@@ -174,4 +174,4 @@ class GeoHATPlaceCubeEnv(_TableCubeEnv):
 
     def _dense_reward(self, snap: dict[str, np.ndarray], info: dict[str, np.ndarray]) -> np.ndarray:
         released = (~info["is_grasped"] & info["obj_at_goal"]).astype(np.float64)
-        return 2.0 * _reach(info["obj_goal_dist"]) + released * (1.0 + _reach(info["ee_rest_dist"]))
+        return 2.0 * reach_reward(info["obj_goal_dist"]) + released * (1.0 + reach_reward(info["ee_rest_dist"]))

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from geohat_data.sources.maniskill_h5 import FETCH_JOINT_NAMES, FETCH_VIRTUAL_BASE_JOINTS
+from geohat_data.robots import fetch
 
 # (obs group, key, width) in the order MS-HAB concatenates them into the 42-dim state.
 MSHAB_STATE_LAYOUT: tuple[tuple[str, str, int], ...] = (
@@ -35,11 +35,9 @@ MSHAB_STATE_LAYOUT: tuple[tuple[str, str, int], ...] = (
 )
 MSHAB_STATE_DIM = sum(width for _, _, width in MSHAB_STATE_LAYOUT)
 # The two Fetch cameras the experts read, in MS-HAB's observation order.
-MSHAB_CAMERAS: tuple[str, ...] = ("fetch_head", "fetch_hand")
+MSHAB_CAMERAS: tuple[str, ...] = tuple(fetch.CAMERAS)
 MSHAB_FRAME_STACK = 3
-# Fetch's 12 non-virtual joints, the ones `agent/qpos` and `agent/qvel` hold in MS-HAB.
-MSHAB_JOINT_NAMES: tuple[str, ...] = FETCH_JOINT_NAMES[len(FETCH_VIRTUAL_BASE_JOINTS) :]
-_N_VIRTUAL = len(FETCH_VIRTUAL_BASE_JOINTS)
+_N_VIRTUAL = fetch.NUM_VIRTUAL_JOINTS
 
 
 class MSHABObsError(ValueError):

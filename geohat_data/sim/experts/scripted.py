@@ -30,33 +30,9 @@ from typing import Any
 
 import numpy as np
 
-# Controller bounds of Fetch's pd_joint_delta_pos (see mani_skill/agents/robots/fetch/fetch.py).
-ARM_DELTA = 0.1  # rad per unit arm action
-BODY_DELTA = 0.1  # rad (m for the torso) per unit body action
-BASE_V_MAX = 1.0  # m/s per unit forward action
-BASE_W_MAX = 3.14  # rad/s per unit yaw action
-CONTROL_DT = 0.05  # s per control step (20 Hz)
-
-# Fetch's `rest` keyframe (qpos order of the sim's active joints, virtual base joints first).
-REST_QPOS = np.array(
-    [0, 0, 0, 0.386, 0, -0.370, 0.562, -1.032, 0.695, 0.955, -0.1, 2.077, 0, 0.015, 0.015]
-)
-ARM_JOINTS = (
-    "shoulder_pan_joint",
-    "shoulder_lift_joint",
-    "upperarm_roll_joint",
-    "elbow_flex_joint",
-    "forearm_roll_joint",
-    "wrist_flex_joint",
-    "wrist_roll_joint",
-)
-BODY_JOINTS = ("head_pan_joint", "head_tilt_joint", "torso_lift_joint")
-# Head geometry from fetch.urdf (m): head_pan joint in the torso_lift_link frame, head_tilt joint
-# in the head_pan_link frame.
-HEAD_PAN_IN_TORSO = np.array([0.053125, 0.0, 0.603001])
-HEAD_TILT_IN_PAN = np.array([0.14253, 0.0, 0.057999])
-HEAD_PAN_LIMIT = 1.57
-HEAD_TILT_LIMITS = (-0.76, 1.45)
+from geohat_data.arrays import to_numpy
+from geohat_data.pose import pose_to_matrix, quat_to_matrix, rotation_log, wrap_angle
+from geohat_data.robots import fetch
 
 # Task geometry (m). The gripper_link origin sits between the fingers; the finger pads reach
 # 0.031 m beyond it along the approach (+x) axis.
@@ -79,50 +55,6 @@ READY_SEEDS = (
     (0.0, -0.5, 0.0, 1.5, 0.0, 1.2, 0.0),
     (-0.4, -0.6, 0.7, 1.6, -0.7, 0.8, 0.6),
 )
-
-
-def _wrap(a: np.ndarray | float) -> np.ndarray | float:
-    """Angle(s) wrapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-def _np(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=np.float64)
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """3x3 rotation of a unit wxyz quaternion."""
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _pose_to_mat(pose: np.ndarray) -> np.ndarray:
-    """4x4 transform of an xyz + wxyz pose."""
-    t = np.eye(4)
-    t[:3, :3] = _quat_to_mat(pose[3:7])
-    t[:3, 3] = pose[:3]
-    return t
-
-
-def _rot_log(r: np.ndarray) -> np.ndarray:
-    """Axis-angle vector (rad) of a rotation matrix."""
-    c = np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)
-    angle = np.arccos(c)
-    if angle < 1e-7:
-        return np.zeros(3)
-    if angle > np.pi - 1e-4:
-        w, v = np.linalg.eigh((r + r.T) / 2)
-        return v[:, np.argmax(w)] * angle
-    vec = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return vec * angle / (2 * np.sin(angle))
 
 
 # ---------------------------------------------------------------------------- kinematics
@@ -150,7 +82,7 @@ class FetchArmKinematics:
         finally:
             logging.disable(level)
         self.joint_names = tuple(chain.get_joint_parameter_names())
-        if self.joint_names != ARM_JOINTS:
+        if self.joint_names != fetch.ARM_JOINTS:
             raise RuntimeError(f"unexpected Fetch arm chain {self.joint_names}")
         self._offsets: list[np.ndarray] = []
         self._axes: list[int | None] = []  # index of the unit rotation axis, None if fixed
@@ -217,7 +149,7 @@ class FetchArmKinematics:
         for _ in range(iters):
             t, jac = self.fk(q)
             e_pos = target[:3, 3] - t[:3, 3]
-            e_rot = _rot_log(target[:3, :3] @ t[:3, :3].T)
+            e_rot = rotation_log(target[:3, :3] @ t[:3, :3].T)
             pos_err, rot_err = float(np.linalg.norm(e_pos)), float(np.linalg.norm(e_rot))
             if pos_err < 5e-4 and rot_err < 5e-3:
                 break
@@ -239,14 +171,6 @@ def top_down_rotation(closing_yaw: float) -> np.ndarray:
     direction at `closing_yaw` (rad)."""
     x = np.array([0.0, 0.0, -1.0])
     y = np.array([np.cos(closing_yaw), np.sin(closing_yaw), 0.0])
-    return np.stack([x, y, np.cross(x, y)], axis=1)
-
-
-def horizontal_rotation(approach_yaw: float) -> np.ndarray:
-    """Gripper orientation (world) pointing horizontally at `approach_yaw` (rad), fingers
-    closing horizontally (to grasp a vertical bar)."""
-    x = np.array([np.cos(approach_yaw), np.sin(approach_yaw), 0.0])
-    y = np.array([-np.sin(approach_yaw), np.cos(approach_yaw), 0.0])
     return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
@@ -287,7 +211,7 @@ class _State:
     """Privileged state of one env (world frame unless noted; m, rad)."""
 
     qpos: np.ndarray  # (15,) sim qpos: base x, y, yaw, then the rest
-    arm_q: np.ndarray  # (7,) in ARM_JOINTS order
+    arm_q: np.ndarray  # (7,) in fetch.ARM_JOINTS order
     torso: np.ndarray  # 4x4 torso_lift_link pose
     gripper: np.ndarray  # (7,) gripper_link pose
     obj: np.ndarray  # (7,) task object pose (cube or handle)
@@ -347,8 +271,8 @@ class ScriptedExpert:
                 return next(i for i, n in enumerate(names) if n.endswith(joint))
 
             self._index = {
-                "arm": np.array([idx(n) for n in ARM_JOINTS]),
-                "body": np.array([idx(n) for n in BODY_JOINTS]),
+                "arm": np.array([idx(n) for n in fetch.ARM_JOINTS]),
+                "body": np.array([idx(n) for n in fetch.BODY_JOINTS]),
             }
         for i in np.asarray(env_ids).reshape(-1).tolist():
             self._plans[int(i)] = _Plan()
@@ -389,23 +313,26 @@ class ScriptedExpert:
     def _read_states(self, u: Any, obs: Any) -> list[_State]:
         agent = u.agent
         assert self._index is not None, "reset() first"
-        qpos = _np(agent.robot.get_qpos())
-        torso = _np(agent.torso_lift_link.pose.raw_pose)
-        gripper = _np(agent.tcp.pose.raw_pose)
-        obj = _np(u.task_object_pose().raw_pose)
-        goal = _np(u.task_goal_pos())
+        qpos = to_numpy(agent.robot.get_qpos(), np.float64)
+        torso = to_numpy(agent.torso_lift_link.pose.raw_pose, np.float64)
+        gripper = to_numpy(agent.tcp.pose.raw_pose, np.float64)
+        obj = to_numpy(u.task_object_pose().raw_pose, np.float64)
+        goal = to_numpy(u.task_goal_pos(), np.float64)
         grasped = None
         if isinstance(obs, dict) and "is_grasped" in obs.get("extra", {}):
-            grasped = _np(obs["extra"]["is_grasped"]).reshape(-1) > 0.5
+            grasped = to_numpy(obs["extra"]["is_grasped"], np.float64).reshape(-1) > 0.5
         else:
-            grasped = _np(agent.is_grasping(u.grasp_target(), max_angle=30)).reshape(-1) > 0.5
+            grasped = (
+                to_numpy(agent.is_grasping(u.grasp_target(), max_angle=30), np.float64).reshape(-1)
+                > 0.5
+            )
         n = qpos.shape[0]
         extra: list[dict[str, Any]] = [{} for _ in range(n)]
         if self.task in ("open", "close"):
-            cab = _np(u.cabinet.pose.raw_pose)
-            opening = _np(u.drawer_qpos()).reshape(-1)
+            cab = to_numpy(u.cabinet.pose.raw_pose, np.float64)
+            opening = to_numpy(u.drawer_qpos(), np.float64).reshape(-1)
             for i in range(n):
-                r = _quat_to_mat(cab[i, 3:])
+                r = quat_to_matrix(cab[i, 3:])
                 extra[i] = {
                     "cab_yaw": float(np.arctan2(r[1, 0], r[0, 0])),
                     "opening": float(opening[i]),
@@ -415,7 +342,7 @@ class ScriptedExpert:
             _State(
                 qpos=qpos[i],
                 arm_q=qpos[i, self._index["arm"]],
-                torso=_pose_to_mat(torso[i]),
+                torso=pose_to_matrix(torso[i]),
                 gripper=gripper[i],
                 obj=obj[i],
                 goal=goal[i],
@@ -434,12 +361,12 @@ class ScriptedExpert:
         forearm out of the head camera's view of the work area."""
         if key not in self._ready:
             torso_in_base = np.eye(4)
-            torso_in_base[:3, 3] = [-0.086875, 0.0, 0.37743 + REST_QPOS[3]]
+            torso_in_base[:3, 3] = [-0.086875, 0.0, 0.37743 + fetch.REST_QPOS[3]]
             target = np.eye(4)
             target[:3, :3] = rot_base
             target[:3, 3] = pos_base
             target = np.linalg.inv(torso_in_base) @ target
-            rest = REST_QPOS[[5, 7, 8, 9, 10, 11, 12]]
+            rest = fetch.REST_QPOS[[5, 7, 8, 9, 10, 11, 12]]
             best, best_cost = None, np.inf
             for seed in READY_SEEDS:
                 q, ep, er = self.kin.ik(target, np.array(seed, float), iters=300)
@@ -451,7 +378,7 @@ class ScriptedExpert:
 
     def _base_err(self, s: _State, target: tuple[float, float, float]) -> tuple[float, float]:
         d = float(np.hypot(target[0] - s.base[0], target[1] - s.base[1]))
-        return d, float(abs(_wrap(target[2] - s.base[2])))
+        return d, float(abs(wrap_angle(target[2] - s.base[2])))
 
     def _gripper_err(self, plan: _Plan, s: _State, target: np.ndarray) -> float:
         return float(np.linalg.norm(s.gripper[:3] - target))
@@ -514,7 +441,7 @@ class ScriptedExpert:
         # rest: fold the arm back with the cube, head to rest, base still
         if plan.t >= 4 and not s.grasped and plan.retries < 2:
             return self._retry(plan, "pregrasp", s)
-        return _Command(arm_joint=REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=-1.0)
+        return _Command(arm_joint=fetch.REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=-1.0)
 
     def _closing_yaw(self, s: _State) -> float:
         """Finger closing direction for the cube: one of its face normals (yaw + k * 90 deg),
@@ -522,7 +449,7 @@ class ScriptedExpert:
         w, x, y, z = s.obj[3:7]
         cube_yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
         ref = s.base[2] + np.pi / 2
-        k = np.round(_wrap(ref - cube_yaw) / (np.pi / 2))
+        k = np.round(wrap_angle(ref - cube_yaw) / (np.pi / 2))
         return float(cube_yaw + k * np.pi / 2)
 
     def _retry(self, plan: _Plan, phase: str, s: _State) -> _Command:
@@ -574,7 +501,7 @@ class ScriptedExpert:
             if self._gripper_err(plan, s, up) < 0.02 or plan.t > 15:
                 plan.goto("rest")
             return _Command(base=None, arm_pos=up, arm_rot=rot, arm_speed=0.02, look_at=goal)
-        return _Command(arm_joint=REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=1.0)
+        return _Command(arm_joint=fetch.REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=1.0)
 
     # ------------------------------------------------------------------ open / close
     def _drawer(self, plan: _Plan, s: _State) -> _Command:
@@ -658,7 +585,7 @@ class ScriptedExpert:
             if self._gripper_err(plan, s, up) < 0.02 or plan.t > 15:
                 plan.goto("rest")
             return _Command(arm_pos=up, arm_rot=rot, arm_speed=0.025, gripper=HANDLE_OPEN)
-        return _Command(arm_joint=REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=HANDLE_OPEN)
+        return _Command(arm_joint=fetch.REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=HANDLE_OPEN)
 
     # ------------------------------------------------------------------ executor
     def _execute(self, plan: _Plan, s: _State, cmd: _Command) -> np.ndarray:
@@ -675,12 +602,12 @@ class ScriptedExpert:
             d = np.asarray(cmd.arm_joint) - s.arm_q
             # A straight line in joint space: every joint arrives at the same time.
             m = np.abs(d).max()
-            scale = min(1.0, ARM_DELTA / m) if m > 0 else 1.0
-            return d * scale / ARM_DELTA
+            scale = min(1.0, fetch.ARM_DELTA / m) if m > 0 else 1.0
+            return d * scale / fetch.ARM_DELTA
         if cmd.arm_pos is None:
             # Hold: the IK target of last step, else where the arm is.
             q_hold = plan.q_des if plan.q_des is not None else s.arm_q
-            return (q_hold - s.arm_q) / ARM_DELTA
+            return (q_hold - s.arm_q) / fetch.ARM_DELTA
         if plan.waypoint is None:
             plan.waypoint = s.gripper[:3].copy()
         step = np.asarray(cmd.arm_pos) - plan.waypoint
@@ -688,7 +615,7 @@ class ScriptedExpert:
         if n > cmd.arm_speed:
             step *= cmd.arm_speed / n
         plan.waypoint = plan.waypoint + step
-        rot = cmd.arm_rot if cmd.arm_rot is not None else _quat_to_mat(s.gripper[3:7])
+        rot = cmd.arm_rot if cmd.arm_rot is not None else quat_to_matrix(s.gripper[3:7])
         target = np.eye(4)
         target[:3, :3] = rot
         target[:3, 3] = plan.waypoint
@@ -696,19 +623,21 @@ class ScriptedExpert:
         seed = plan.q_des if plan.q_des is not None else s.arm_q
         q, _, _ = self.kin.ik(target_torso, seed, iters=self.ik_iters)
         plan.q_des = q
-        return (q - s.arm_q) / ARM_DELTA
+        return (q - s.arm_q) / fetch.ARM_DELTA
 
     def _body_action(self, s: _State, look_at: np.ndarray | None) -> np.ndarray:
         assert self._index is not None
         body_q = s.qpos[self._index["body"]]  # head_pan, head_tilt, torso
-        target = REST_QPOS[[4, 6, 3]].copy()
+        target = fetch.REST_QPOS[[4, 6, 3]].copy()
         if look_at is not None:
-            p = (np.linalg.inv(s.torso) @ np.append(look_at, 1.0))[:3] - HEAD_PAN_IN_TORSO
-            pan = float(np.clip(np.arctan2(p[1], p[0]), -HEAD_PAN_LIMIT, HEAD_PAN_LIMIT))
-            horiz = np.hypot(p[0], p[1]) - HEAD_TILT_IN_PAN[0]
-            tilt = np.arctan2(-(p[2] - HEAD_TILT_IN_PAN[2]), max(horiz, 1e-3))
-            target[0], target[1] = pan, float(np.clip(tilt, *HEAD_TILT_LIMITS))
-        return np.clip((target - body_q) / BODY_DELTA, -1.0, 1.0)
+            p = (np.linalg.inv(s.torso) @ np.append(look_at, 1.0))[:3] - fetch.HEAD_PAN_IN_TORSO
+            pan = float(
+                np.clip(np.arctan2(p[1], p[0]), -fetch.HEAD_PAN_LIMIT, fetch.HEAD_PAN_LIMIT)
+            )
+            horiz = np.hypot(p[0], p[1]) - fetch.HEAD_TILT_IN_PAN[0]
+            tilt = np.arctan2(-(p[2] - fetch.HEAD_TILT_IN_PAN[2]), max(horiz, 1e-3))
+            target[0], target[1] = pan, float(np.clip(tilt, *fetch.HEAD_TILT_LIMITS))
+        return np.clip((target - body_q) / fetch.BODY_DELTA, -1.0, 1.0)
 
     def _base_action(
         self, s: _State, target: tuple[float, float, float] | None, track: bool = False
@@ -725,17 +654,17 @@ class ScriptedExpert:
             sign = 1.0
             if np.cos(heading - yaw) < 0 and d < 0.5:
                 heading, sign = heading + np.pi, -1.0
-            e = float(_wrap(heading - yaw))
+            e = float(wrap_angle(heading - yaw))
             v = sign * self.base_gain * d * max(np.cos(e), 0.0) ** 4 if abs(e) < 0.6 else 0.0
             w = self.yaw_gain * e
         else:
             # At the standoff: turn to the final yaw, hold the distance along the heading.
             along = dx * np.cos(yaw) + dy * np.sin(yaw)
             v = self.base_gain * along
-            w = self.yaw_gain * float(_wrap(target[2] - yaw))
+            w = self.yaw_gain * float(wrap_angle(target[2] - yaw))
         v = float(np.clip(v, -self.base_speed, self.base_speed))
         w = float(np.clip(w, -self.yaw_speed, self.yaw_speed))
-        return np.array([v / BASE_V_MAX, w / BASE_W_MAX])
+        return np.array([v / fetch.BASE_V_MAX, w / fetch.BASE_W_MAX])
 
 
 def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:

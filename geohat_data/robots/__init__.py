@@ -1,0 +1,1 @@
+"""Robot facts, one module per robot (as ManiSkill's agents/robots/<robot>/)."""
