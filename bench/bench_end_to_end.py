@@ -104,7 +104,7 @@ def _train_variant(
 
 
 def _config_batch(config: str) -> int:
-    from geohat_data.policy import load_train_config
+    from geohat_data.training.config import load_train_config
 
     return int(load_train_config(config)["training"]["batch_size"])
 

@@ -30,7 +30,8 @@ from typing import Any  # noqa: E402
 
 import torch  # noqa: E402
 
-from geohat_data.policy import GeoHATPolicy, PolicyConfig, load_train_config  # noqa: E402
+from geohat_data.policy import GeoHATPolicy, PolicyConfig  # noqa: E402
+from geohat_data.training.config import load_train_config  # noqa: E402
 
 STATE_DIM, ARM_DIM, BASE_DIM = 31, 11, 2  # fetch_mshab
 CAMERAS = ("head", "wrist")

@@ -21,12 +21,8 @@ from collections.abc import Callable  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from geohat_data.geometry import (  # noqa: E402
-    CROP_SIZE,
-    _pointmap_torch,
-    patch_statistics,
-    pointmap_from_depth,
-)
+from geohat_data.crops import CROP_SIZE  # noqa: E402
+from geohat_data.geometry import patch_statistics, pointmap_from_depth  # noqa: E402
 
 
 def best_of(fn: Callable[[], object], repeats: int) -> float:
@@ -64,8 +60,10 @@ def main() -> None:
     bufs = (np.empty((n, s, s, 3), np.float32), np.empty((n, s, s), bool))
     t_np_out = best_of(lambda: pointmap_from_depth(depth, K, out=bufs), args.repeats)
     t_th = best_of(lambda: pointmap_from_depth(depth_t, K_t), args.repeats)
-    # The pure torch-ops kernel (what runs for autograd inputs or on an accelerator).
-    t_th_ops = best_of(lambda: _pointmap_torch(depth_t, K_t, 1e-3, 0.2, 3.0), args.repeats)
+    # The pure torch-ops kernel (what runs for autograd inputs or on an accelerator): depth in
+    # metres that requires grad takes it.
+    depth_m = (depth_t.to(torch.float32) / 1000.0).requires_grad_(True)
+    t_th_ops = best_of(lambda: pointmap_from_depth(depth_m, K_t), args.repeats)
 
     pm, valid = pointmap_from_depth(depth, K)
     pm_t, valid_t = torch.from_numpy(pm), torch.from_numpy(valid)

@@ -54,32 +54,31 @@ def build_store(path: Path, episodes: int, length: int) -> None:
             w.append(synthetic_episode(emb, length, seed=i))
 
 
-def _meta(store: Path, batch: int) -> tuple[dict[str, Any], Any]:
-    """The run description train() would build, and the data module."""
-    from geohat_data.policy import load_train_config
+def _meta(store: Path, batch: int) -> tuple[Any, Any]:
+    """The run description train() would build (RunMeta), and the data module."""
+    from geohat_data.policy.config import PolicyConfig
+    from geohat_data.training.config import TrainingConfig, load_train_config
     from geohat_data.training.datamodule import GeoHATDataModule
+    from geohat_data.training.meta import RunMeta
 
     cfg = load_train_config(CONFIG, {"training.batch_size": batch, "training.val_fraction": 0.0})
-    dm = GeoHATDataModule.from_config(store, cfg["training"], cache="ram", num_workers=0)
+    training = TrainingConfig.from_dict(cfg["training"])
+    dm = GeoHATDataModule.from_config(store, training, cache="ram", num_workers=0)
     dm.setup("fit")
-    meta = {
-        "model_config": cfg["model"],
-        "training_config": cfg["training"],
-        "state_dim": dm.state_dim,
-        "arm_dim": dm.arm_dim,
-        "base_dim": dm.base_dim,
-        "camera_names": dm.camera_names,
-        "horizon": cfg["training"]["horizon"],
-        "n_action_steps": cfg["training"]["n_action_steps"],
-        "crop_size": cfg["training"]["crop_size"],
-        "normalizers": dm.normalizers_dict(),
-        "datasets": [],
-    }
+    meta = RunMeta(
+        model=PolicyConfig.from_dict(cfg["model"]),
+        training=training,
+        state_dim=dm.state_dim,
+        arm_dim=dm.arm_dim,
+        base_dim=dm.base_dim,
+        camera_names=dm.camera_names,
+        normalizers=dm.normalizers_dict(),
+    )
     return meta, dm
 
 
 def fit_samples_per_s(
-    meta: dict[str, Any], loader: DataLoader | None, dm: Any, steps: int, batch: int
+    meta: Any, loader: DataLoader | None, dm: Any, steps: int, batch: int
 ) -> float:
     """Samples/s of Trainer.fit over `steps` steps (the first step left out)."""
     import lightning.pytorch as pl

@@ -6,7 +6,9 @@ what to fix.
 
 from __future__ import annotations
 
+import copy
 import json
+from collections.abc import Mapping
 from functools import cache, lru_cache
 from pathlib import Path
 from typing import Any
@@ -92,3 +94,15 @@ def resolve_pipeline(kind: str, name_or_path: str | Path) -> Path:
             return path
     known = sorted(p.stem for p in folder.glob("*.y*ml")) if folder.is_dir() else []
     raise ConfigError(f"no {kind} definition named '{name_or_path}' in {folder} (known: {known})")
+
+
+def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """`base` with `override` on top: mappings merge recursively, anything else is replaced.
+    Neither input is modified; the result shares no mutable objects with them."""
+    out: dict[str, Any] = copy.deepcopy(dict(base))
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out

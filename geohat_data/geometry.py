@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from geohat_data.crops import center_crop_offsets, crop_view, size_pair
+
 if TYPE_CHECKING:
     import torch
 
@@ -44,8 +46,6 @@ MAX_DEPTH_M = 3.0
 """Depth beyond this range (metres) is treated as invalid (paper: valid depth is (0, 3] m)."""
 PATCH_SIZE = 14
 """DINOv2 ViT-B/14 patch size in pixels."""
-CROP_SIZE = 126
-"""Policy input side in pixels: 9 x 9 patches of 14 px."""
 
 # Output chunk of the NumPy PointMap path, in pixels. 64 K pixels = 768 KB of float32 XYZ, so the
 # three strided component writes stay in L2 and the output goes to memory once (measured ~1.6x
@@ -330,70 +330,6 @@ def opengl_to_opencv(points: Array) -> Array:
 # --------------------------------------------------------------------------------------------
 # crops and per-patch statistics
 # --------------------------------------------------------------------------------------------
-def _pair(x: int | Sequence[int]) -> tuple[int, int]:
-    if isinstance(x, (int, np.integer)):
-        return int(x), int(x)
-    a, b = x
-    return int(a), int(b)
-
-
-def center_crop_offsets(size: int | Sequence[int], crop: int | Sequence[int]) -> tuple[int, int]:
-    """(top, left) pixel offsets of a centred crop.
-
-    ``size`` is the image (height, width) (or one int for square), ``crop`` the crop
-    (height, width) (or one int). An odd margin puts the extra pixel at the bottom/right, e.g.
-    128 -> 126 gives (1, 1) and 480 x 640 -> 480 gives (0, 80).
-    """
-    (H, W), (h, w) = _pair(size), _pair(crop)
-    if h > H or w > W or h <= 0 or w <= 0:
-        raise ValueError(f"crop {(h, w)} does not fit in image {(H, W)}")
-    return (H - h) // 2, (W - w) // 2
-
-
-def random_crop_offsets(
-    size: int | Sequence[int], crop: int | Sequence[int], rng: np.random.Generator
-) -> tuple[int, int]:
-    """(top, left) of a crop placed uniformly at random (same size conventions as
-    :func:`center_crop_offsets`); every integer placement is equally likely."""
-    (H, W), (h, w) = _pair(size), _pair(crop)
-    if h > H or w > W or h <= 0 or w <= 0:
-        raise ValueError(f"crop {(h, w)} does not fit in image {(H, W)}")
-    return int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
-
-
-def crop(
-    array: Array,
-    top: int,
-    left: int,
-    size: int | Sequence[int],
-    *,
-    channels: bool | None = None,
-) -> Array:
-    """Crop the spatial axes of an image-like array; returns a view (numpy and torch).
-
-    Args:
-        array: (..., H, W, C) or (..., H, W).
-        top, left: offsets in pixels.
-        size: crop (height, width) or one int for square.
-        channels: whether the last axis is a channel axis. None infers it: True iff the array
-            has >= 3 dims and its last axis has 1, 3 or 4 entries (so pass it explicitly for a
-            (B, H, W) stack whose W is 1, 3 or 4).
-    """
-    h, w = _pair(size)
-    if channels is None:
-        channels = array.ndim >= 3 and array.shape[-1] in (1, 3, 4)
-    ax_h = -3 if channels else -2
-    H, W = array.shape[ax_h], array.shape[ax_h + 1]
-    if top < 0 or left < 0 or top + h > H or left + w > W:
-        raise ValueError(f"crop top={top} left={left} size={(h, w)} outside image {(H, W)}")
-    if channels:
-        return array[..., top : top + h, left : left + w, :]
-    return array[..., top : top + h, left : left + w]
-
-
-_crop = crop  # patch_statistics has a `crop` argument that shadows the function
-
-
 def _resolve_crop(crop_arg: object, H: int, W: int) -> tuple[int, int, int, int] | None:
     if crop_arg is None:
         return None
@@ -402,7 +338,7 @@ def _resolve_crop(crop_arg: object, H: int, W: int) -> tuple[int, int, int, int]
         return t, left, int(crop_arg), int(crop_arg)
     if len(crop_arg) == 3:
         t, left, size = crop_arg
-        h, w = _pair(size)
+        h, w = size_pair(size)
         return int(t), int(left), h, w
     raise ValueError("crop must be None, an int (centre crop side) or (top, left, size)")
 
@@ -438,8 +374,8 @@ def patch_statistics(
     box = _resolve_crop(crop, H, W)
     if box is not None:
         t, left, h, w = box
-        pointmap = _crop(pointmap, t, left, (h, w), channels=True)
-        valid = _crop(valid, t, left, (h, w), channels=False)
+        pointmap = crop_view(pointmap, t, left, (h, w), channels=True)
+        valid = crop_view(valid, t, left, (h, w), channels=False)
         H, W = h, w
     p = patch_size
     if H % p or W % p:
@@ -652,7 +588,7 @@ def resize_rgb_area(rgb: np.ndarray, out_size: Sequence[int]) -> np.ndarray:
 # depth perturbations (robustness evaluation)
 # --------------------------------------------------------------------------------------------
 def _region_bounds(region_size: int | Sequence[int], H: int, W: int) -> tuple[int, int, int, int]:
-    lo, hi = _pair(region_size)
+    lo, hi = size_pair(region_size)
     if lo <= 0 or hi < lo:
         raise ValueError(f"region_size must be (min, max) with 0 < min <= max, got {region_size}")
     return min(lo, H), min(hi, H), min(lo, W), min(hi, W)

@@ -317,8 +317,8 @@ def test_the_policy_trains_and_predicts_on_the_real_robot_dataset(bags: dict[str
     import torch
 
     from geohat_data.dataset import GeoHATDataset
-    from geohat_data.policy.config import load_train_config
     from geohat_data.policy.geohat import GeoHATPolicy
+    from geohat_data.training.config import load_train_config
 
     ds = GeoHATDataset(bags["out"], split="all", horizon=16, rgb_dtype="float32", progress=False)
     policy = GeoHATPolicy(

@@ -10,13 +10,12 @@ import pytest
 import torch
 
 from geohat_data import geometry as geo
+from geohat_data.crops import CROP_SIZE, center_crop_offsets, random_crop_offsets
+from geohat_data.crops import crop_view as crop
 from geohat_data.geometry import (
-    CROP_SIZE,
     MAX_DEPTH_M,
     PATCH_SIZE,
     POINTMAP_SCALE,
-    center_crop_offsets,
-    crop,
     dropout_mask,
     intrinsics_after_crop_resize,
     opengl_to_opencv,
@@ -24,7 +23,6 @@ from geohat_data.geometry import (
     perturb_depth,
     perturb_pointmap,
     pointmap_from_depth,
-    random_crop_offsets,
     resize_depth_nearest_valid,
     resize_rgb_area,
 )

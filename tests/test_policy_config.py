@@ -8,8 +8,11 @@ import pytest
 import yaml
 
 from geohat_data.config import ConfigError, schema_errors
-from geohat_data.policy import DEFAULT_TRAINING, PolicyConfig, load_train_config
+from geohat_data.policy import PolicyConfig
 from geohat_data.resources import pipelines_dir
+from geohat_data.training.config import TrainingConfig, load_train_config
+
+DEFAULT_TRAINING = TrainingConfig().to_dict()
 
 
 def test_both_shipped_configs_load_complete_and_revalidate() -> None:

@@ -12,9 +12,10 @@ import torch
 
 from geohat_data.dataset import GeoHATDataset
 from geohat_data.embodiment import Embodiment
-from geohat_data.policy import GeoHATPolicy, PolicyConfig, load_train_config
+from geohat_data.policy import GeoHATPolicy, PolicyConfig
 from geohat_data.store.writer import EpisodeWriter
 from geohat_data.synthetic import synthetic_episode
+from geohat_data.training.config import load_train_config
 
 torch.set_num_threads(1)
 

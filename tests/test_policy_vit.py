@@ -11,9 +11,10 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (PyTorch's conventional alias)
 from safetensors.torch import save_file
 
-from geohat_data.policy import GeoHATPolicy, PolicyConfig, load_train_config
+from geohat_data.policy import GeoHATPolicy, PolicyConfig
 from geohat_data.policy.lora import LoRALinear, apply_lora, freeze_except_lora, lora_parameters
 from geohat_data.policy.vit import DinoVisionTransformer, load_dinov2_weights, official_keys
+from geohat_data.training.config import load_train_config
 
 
 def official_shapes(

@@ -83,8 +83,8 @@ def test_checkpoint_round_trips_into_a_runnable_policy(
     overfit_run: dict[str, Any], store: Path
 ) -> None:
     from geohat_data.dataset import GeoHATDataset
-    from geohat_data.policy import load_train_config
     from geohat_data.training import load_policy
+    from geohat_data.training.config import load_train_config
 
     ckpt = Path(overfit_run["result"].checkpoint)
     assert ckpt.name == "last.ckpt" and ckpt.is_file()
@@ -113,7 +113,7 @@ def test_checkpoint_round_trips_into_a_runnable_policy(
     assert runnable.global_step == 200
     norms = ds.normalizers_dict()
     assert runnable.state_normalizer.to_dict() == norms["state"]
-    assert runnable.action_normalizer.to_dict() == norms["action"]
+    assert runnable.action_normalization.action.to_dict() == norms["action"]
     assert runnable.embodiment.to_attrs() == norms["embodiment"]
     assert runnable.meta["model_config"] == load_train_config(CONFIG)["model"]
     assert runnable.meta["training_config"]["optimizer"]["lr"] == FAST["training.optimizer.lr"]

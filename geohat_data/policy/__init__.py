@@ -1,10 +1,11 @@
 """GeoHAT policy: DINOv2 + LoRA, Fourier spatial encoder, gated fusion, hybrid whole-body decoder.
 
 Public API (imported lazily, so loading a training config does not import torch):
-GeoHATPolicy, PolicyConfig, load_train_config, DEFAULT_TRAINING.
+GeoHATPolicy, PolicyConfig, make_policy (the training config loader is training.config).
 
 One file per component: vit.py (backbone with the official DINOv2 names), lora.py, fourier.py,
-fusion.py, decoder.py, diffusion.py, geohat.py (the policy), config.py.
+fusion.py, decoder.py, diffusion.py, geohat.py (the policy), config.py, factory.py (the one
+seam that builds a policy from a run's meta).
 """
 
 from __future__ import annotations
@@ -15,8 +16,7 @@ from typing import Any
 _EXPORTS = {
     "GeoHATPolicy": "geohat_data.policy.geohat",
     "PolicyConfig": "geohat_data.policy.config",
-    "load_train_config": "geohat_data.policy.config",
-    "DEFAULT_TRAINING": "geohat_data.policy.config",
+    "make_policy": "geohat_data.policy.factory",
 }
 
 __all__ = list(_EXPORTS)

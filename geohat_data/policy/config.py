@@ -1,19 +1,16 @@
-"""Policy configuration: the PolicyConfig dataclasses and loading a training run from pipelines/train/.
-
-A training file has a `model` section (PolicyConfig) and a `training` section (read by the
-training module); both are validated by `schemas/train.schema.json`. Defaults are the paper's
-values, so a file only states what it changes.
+"""Policy configuration: the PolicyConfig dataclasses, the `model` section of a
+pipelines/train/*.yaml file (validated by `schemas/train.schema.json`; the whole file is loaded
+by `training.config.load_train_config`). Defaults are the paper's values, so a file only states
+what it changes.
 """
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
-from pathlib import Path
 from typing import Any
 
-from geohat_data.config import ConfigError, load_file, resolve_pipeline, validate_against
+from geohat_data.config import ConfigError, validate_against
 
 SCHEMA = "train"
 
@@ -172,105 +169,3 @@ def _plain(x: Any) -> Any:
     if isinstance(x, list | tuple):
         return [_plain(v) for v in x]
     return x
-
-
-# -------------------------------------------------------------------------- training section
-DEFAULT_TRAINING: dict[str, Any] = {
-    "seed": 0,
-    "batch_size": 64,
-    "max_steps": 30000,
-    "optimizer": {
-        "name": "adamw",
-        "lr": 1.0e-4,
-        "weight_decay": 1.0e-6,
-        "betas": [0.9, 0.999],
-        "eps": 1.0e-8,
-    },
-    "lr_scheduler": {"name": "cosine", "warmup_steps": 500},
-    "ema": {
-        "enabled": True,
-        "power": 0.75,
-        "inv_gamma": 1.0,
-        "min_value": 0.0,
-        "max_value": 0.9999,
-        "update_after_step": 0,
-    },
-    "grad_clip_norm": None,
-    "precision": "auto",
-    "horizon": 16,
-    "n_action_steps": 8,
-    "crop_size": 126,
-    "random_crop": True,
-    "cameras": ["head", "wrist"],
-    "val_fraction": 0.1,
-    "val_every_steps": 1000,
-    "checkpoint_every_steps": 1000,
-    "log_every_steps": 50,
-    "num_workers": 2,
-    "depth_noise_sigma_mm": 0.0,
-    "depth_dropout_fraction": 0.0,
-}
-
-
-def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    """Mappings merge key by key; anything else is replaced."""
-    out = copy.deepcopy(dict(base))
-    for key, value in over.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
-
-
-def _apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: str) -> None:
-    for dotted, value in overrides.items():
-        keys = dotted.split(".")
-        node = data
-        for i, key in enumerate(keys[:-1]):
-            child = node.setdefault(key, {})
-            if not isinstance(child, dict):
-                raise ConfigError(
-                    f"{source}: override {dotted!r}: {'/'.join(keys[: i + 1])} is not a mapping"
-                )
-            node = child
-        node[keys[-1]] = value
-
-
-def load_train_config(
-    name_or_path: str | Path, overrides: Mapping[str, Any] | None = None
-) -> dict[str, Any]:
-    """Load `pipelines/train/<name>.yaml` (or a path), validate it, fill every default.
-
-    Args:
-        name_or_path: a bare name ("geohat_cpu_tiny") or a YAML/JSON file path.
-        overrides: dotted keys applied before validation, e.g. {"model.fusion": "addition",
-            "training.max_steps": 100} (the ablation switches from a command line).
-
-    Returns:
-        {"description": str, "model": complete PolicyConfig.to_dict(), "training": complete
-        training section}; the result validates against the schema again.
-
-    Raises:
-        ConfigError naming the file and the key at fault.
-    """
-    path = resolve_pipeline("train", name_or_path)
-    data = load_file(path, None)
-    if not isinstance(data, dict):
-        raise ConfigError(
-            f"{path}: expected a mapping with a 'model' section, got {type(data).__name__}"
-        )
-    if overrides:
-        _apply_overrides(data, overrides, str(path))
-    validate_against(data, SCHEMA, str(path))
-    try:
-        model = PolicyConfig.from_dict(data["model"], source=str(path)).to_dict()
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
-    training = _merge(DEFAULT_TRAINING, data.get("training") or {})
-    if training["n_action_steps"] > training["horizon"]:
-        raise ConfigError(
-            f"{path}: training/n_action_steps {training['n_action_steps']} exceeds "
-            f"training/horizon {training['horizon']}"
-        )
-    return {"description": data.get("description", ""), "model": model, "training": training}

@@ -5,7 +5,8 @@ A `ObservationConverter` takes one (batched) raw ManiSkill / MS-HAB observation 
 and returns the dataset's sample layout with a leading batch axis (see `geohat_data.dataset`):
 the state goes through `observe.state_from_obs` (what the collector records), depth through
 `geometry.pointmap_from_depth` on the full frame (what the recorder stores), then the centre crop
-and the stored state normalizer, as GeoHATDataset does for validation. The paper's test-time depth
+(`crops.center_crop`, the placement GeoHATDataset uses for validation) and the stored state
+normalizer (`normalize.Normalizer`, the dataset's). The paper's test-time depth
 corruptions (`geometry.perturb_depth`) are applied to the raw depth before the PointMap.
 """
 
@@ -19,14 +20,9 @@ import numpy as np
 import torch
 
 from geohat_data.arrays import to_numpy
-from geohat_data.dataset import Normalizer
-from geohat_data.geometry import (
-    MAX_DEPTH_M,
-    POINTMAP_SCALE,
-    center_crop_offsets,
-    perturb_depth,
-    pointmap_from_depth,
-)
+from geohat_data.crops import CROP_SIZE, center_crop
+from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, perturb_depth, pointmap_from_depth
+from geohat_data.normalize import Normalizer
 from geohat_data.sim.observe import state_from_obs
 
 
@@ -54,7 +50,7 @@ class ObservationConverter:
     state_normalizer: Normalizer
     state_terms: Sequence[str] = ("qpos", "qvel", "tcp_pose_wrt_base")
     privileged_extras: Sequence[str] = ()
-    crop_size: int = 126
+    crop_size: int = CROP_SIZE
     rgb_dtype: str = "uint8"
     pointmap_scale: float = POINTMAP_SCALE
     max_depth_m: float = MAX_DEPTH_M
@@ -121,19 +117,16 @@ class ObservationConverter:
             )
             if self.pointmap_quant_scale:
                 pm = quantize_pointmap(pm, self.pointmap_quant_scale)
-            top, left = center_crop_offsets(depth.shape[-2:], c)
-            rgb_c = np.ascontiguousarray(
-                rgb[:, top : top + c, left : left + c, :].transpose(0, 3, 1, 2)
-            )
-            im = torch.fromto_numpy(rgb_c.astype(np.uint8, copy=False))
+            rgb_c = np.ascontiguousarray(center_crop(rgb, c, channels=True).transpose(0, 3, 1, 2))
+            im = torch.from_numpy(rgb_c.astype(np.uint8, copy=False))
             if self.rgb_dtype == "float32":
                 im = torch.div(im, 255.0)
             out["rgb"][name] = im
-            out["pointmap"][name] = torch.fromto_numpy(
-                np.ascontiguousarray(pm[:, top : top + c, left : left + c])
+            out["pointmap"][name] = torch.from_numpy(
+                np.ascontiguousarray(center_crop(pm, c, channels=True))
             )
-            out["pointmap_valid"][name] = torch.fromto_numpy(
-                np.ascontiguousarray(valid[:, top : top + c, left : left + c])
+            out["pointmap_valid"][name] = torch.from_numpy(
+                np.ascontiguousarray(center_crop(valid, c, channels=False))
             )
-        out["state"] = torch.fromto_numpy(np.ascontiguousarray(state[sel]))
+        out["state"] = torch.from_numpy(np.ascontiguousarray(state[sel]))
         return out

@@ -41,6 +41,7 @@ from referencing import Registry, Resource
 
 from geohat_data.config import (
     ConfigError,
+    deep_merge,
     key_path,
     load_file,
     load_schema,
@@ -73,18 +74,6 @@ def _repo_relative(path: Path) -> str:
         return str(path.resolve().relative_to(root.resolve()))
     except ValueError:
         return str(path)
-
-
-def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    """`base` with `override` on top: mappings merge recursively, anything else is replaced.
-    Neither input is modified; the result shares no mutable objects with them."""
-    out: dict[str, Any] = copy.deepcopy(dict(base))
-    for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = deep_merge(out[key], value)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
 
 
 def _did_you_mean(name: str, known: Iterable[str]) -> str:

@@ -2,25 +2,16 @@
 wrap it with the stored normalizers, embodiment and observation conversion.
 
 A checkpoint is Lightning's own file (`last.ckpt`, resumable) with one extra entry,
-`checkpoint["geohat"]` (see `module.GeoHATLitModule.checkpoint_payload`):
-
-    format, version, global_step
-    model_config       PolicyConfig.to_dict()
-    training_config    the training section it was trained with
-    state_dim, arm_dim, base_dim, camera_names, horizon, n_action_steps, crop_size, rgb_dtype
-    pointmap           {"scale", "max_depth_m", "quant_scale"} of the training data (quant_scale:
-                       the stores' int16 fixed-scale PointMap codec, applied to live PointMaps)
-    normalizers        GeoHATDataset.normalizers_dict(): state / action min-max, arm_dims,
-                       base_dims, embodiment (the full embodiment spec)
-    datasets           per store: path, task, episodes, steps, seeds of its episodes
-    ema                {"names": trainable parameter names, "state": EMAModel.state_dict()}
+`checkpoint["geohat"]` (see `module.GeoHATLitModule.checkpoint_payload`): the run's
+`meta.RunMeta.to_dict()` (configs, dimensions, cameras, normalizers, datasets, split) plus
+`format`, `version`, `global_step` and `ema` ({"names": trainable parameter names, "state":
+EMAModel.state_dict()}).
 
 Everything but the tensors is plain data, so the file loads with `torch.load(weights_only=True)`.
 """
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,10 +20,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from geohat_data.dataset import Normalizer
+from geohat_data.arrays import to_numpy
 from geohat_data.embodiment import Embodiment, state_composition
+from geohat_data.normalize import ActionNormalizer, Normalizer
 from geohat_data.robots import fetch
 from geohat_data.sim.policy_input import ObservationConverter
+from geohat_data.training.meta import MetaVersionError, RunMeta
 
 CHECKPOINT_KEY = "geohat"
 _POLICY_PREFIX = "policy."
@@ -69,6 +62,10 @@ def read_checkpoint(path: str | Path) -> LoadedCheckpoint:
             "checkpoints come from `geohat-data train` (<out>/checkpoints/last.ckpt)"
         )
     meta = ckpt[CHECKPOINT_KEY]
+    try:
+        RunMeta.from_dict(meta)
+    except (MetaVersionError, KeyError, ValueError) as exc:
+        raise CheckpointError(f"{path}: {exc}") from exc
     state = {
         k[len(_POLICY_PREFIX) :]: v
         for k, v in ckpt["state_dict"].items()
@@ -79,30 +76,14 @@ def read_checkpoint(path: str | Path) -> LoadedCheckpoint:
     )
 
 
-def build_policy(meta: Mapping[str, Any], load_pretrained: bool = False) -> Any:
-    """A GeoHATPolicy of the shape a checkpoint payload describes; `load_pretrained` also loads
-    the config's backbone weights file (a fresh training run), else the weights are random
-    until a state dict is loaded."""
-    from geohat_data.policy import GeoHATPolicy, PolicyConfig
+def build_policy(meta: Mapping[str, Any] | RunMeta, load_pretrained: bool = False) -> Any:
+    """The policy a checkpoint payload (or RunMeta) describes (`policy.factory.make_policy`);
+    `load_pretrained` also loads the config's backbone weights file (a fresh training run), else
+    the weights are random until a state dict is loaded."""
+    from geohat_data.policy.factory import make_policy
 
-    args = (
-        PolicyConfig.from_dict(meta["model_config"]),
-        int(meta["state_dim"]),
-        int(meta["arm_dim"]),
-        int(meta["base_dim"]),
-    )
-    kwargs = {"camera_names": tuple(meta["camera_names"]), "horizon": int(meta["horizon"])}
-    if load_pretrained:
-        return GeoHATPolicy(*args, **kwargs, load_pretrained=True)
-    # Restoring: the state dict holds the backbone, so the policy's "no weights given" warning
-    # would be misleading.
-    policy_logger = logging.getLogger("geohat_data.policy.geohat")
-    level = policy_logger.level
-    policy_logger.setLevel(logging.ERROR)
-    try:
-        return GeoHATPolicy(*args, **kwargs, load_pretrained=False)
-    finally:
-        policy_logger.setLevel(level)
+    run = meta if isinstance(meta, RunMeta) else RunMeta.from_dict(meta)
+    return make_policy(run, load_pretrained=load_pretrained)
 
 
 def policy_from_checkpoint(loaded: LoadedCheckpoint, use_ema: bool = True) -> Any:
@@ -154,23 +135,20 @@ class RunnablePolicy:
         global_step: int = 0,
     ) -> None:
         self.meta = dict(meta)
+        self.run = RunMeta.from_dict(self.meta)
         self.device = torch.device(device) if device is not None else _default_device()
         self.policy = policy.to(self.device).eval()
         self.checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
         self.global_step = int(global_step)
-        norms = self.meta["normalizers"]
+        norms = self.run.normalizers
         self.embodiment = Embodiment(norms["embodiment"])
         self.state_normalizer = Normalizer.from_dict(norms["state"])
-        self.action_normalizer = Normalizer.from_dict(norms["action"])
-        self.arm_dims = list(norms["arm_dims"])
-        self.base_dims = list(norms["base_dims"])
-        self.arm_normalizer = self.action_normalizer.select(self.arm_dims)
-        self.base_normalizer = self.action_normalizer.select(self.base_dims)
-        self.camera_names = list(self.meta["camera_names"])
-        self.horizon = int(self.meta["horizon"])
-        self.n_action_steps = int(self.meta["n_action_steps"])
-        self.crop_size = int(self.meta["crop_size"])
-        self.rgb_dtype = str(self.meta.get("rgb_dtype", "uint8"))
+        self.action_normalization = ActionNormalizer.from_dict(norms)
+        self.camera_names = list(self.run.camera_names)
+        self.horizon = self.run.horizon
+        self.n_action_steps = self.run.n_action_steps
+        self.crop_size = self.run.crop_size
+        self.rgb_dtype = self.run.rgb_dtype
         bounds = self.embodiment.spec["action"].get("bounds")
         self.action_bounds = tuple(float(b) for b in bounds) if bounds else None
         self._converter: ObservationConverter | None = None
@@ -196,18 +174,18 @@ class RunnablePolicy:
             "cameras": self.camera_names,
             "horizon": self.horizon,
             "n_action_steps": self.n_action_steps,
-            "geometry": self.meta["model_config"]["geometry"]["input"],
-            "fusion": self.meta["model_config"]["fusion"],
+            "geometry": self.run.model.geometry.input,
+            "fusion": self.run.model.fusion,
             "datasets": [
                 {k: d.get(k) for k in ("path", "task", "episodes", "steps")}
-                for d in self.meta.get("datasets", [])
+                for d in self.run.datasets
             ],
         }
 
     def training_seeds(self) -> dict[str, set[int]]:
         """Seeds of the training stores' episodes, per task."""
         out: dict[str, set[int]] = {}
-        for d in self.meta.get("datasets", []):
+        for d in self.run.datasets:
             out.setdefault(str(d.get("task")), set()).update(int(s) for s in d.get("seeds", []))
         return out
 
@@ -237,7 +215,7 @@ class RunnablePolicy:
             terms, extras = state_composition(self.state_names)
             state_terms = terms if state_terms is None else state_terms
             privileged_extras = extras if privileged_extras is None else privileged_extras
-        pm = self.meta.get("pointmap", {})
+        pm = self.run.pointmap
         kwargs = {}
         if "scale" in pm:
             kwargs["pointmap_scale"] = float(pm["scale"])
@@ -296,14 +274,9 @@ class RunnablePolicy:
         self, arm: np.ndarray | torch.Tensor, base: np.ndarray | torch.Tensor
     ) -> np.ndarray:
         """Policy outputs in [-1, 1] (..., arm) and (..., base) -> raw actions (..., A)."""
-        arm_np = arm.detach().float().cpu().numpy() if isinstance(arm, torch.Tensor) else arm
-        base_np = base.detach().float().cpu().numpy() if isinstance(base, torch.Tensor) else base
-        arm_raw = self.arm_normalizer.unnormalize(np.asarray(arm_np, np.float32))
-        base_raw = self.base_normalizer.unnormalize(np.asarray(base_np, np.float32))
-        out = np.empty((*arm_raw.shape[:-1], self.action_dim), dtype=np.float32)
-        out[..., self.arm_dims] = arm_raw
-        out[..., self.base_dims] = base_raw
-        return out
+        return self.action_normalization.unnormalize(
+            to_numpy(arm, np.float32), to_numpy(base, np.float32)
+        )
 
     @torch.no_grad()
     def predict_normalized(

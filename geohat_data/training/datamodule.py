@@ -9,7 +9,7 @@ DistributedSampler is switched off for this loader: it would split samples, not 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from geohat_data.dataset import GeoHATDataset, IndexBatchSampler, _BatchView
+from geohat_data.dataset import BatchView, DatasetConfig, GeoHATDataset, IndexBatchSampler
 from geohat_data.store.reader import open_store
 
 # "auto" keeps the split in process memory while it takes at most this share of the machine's
@@ -98,70 +98,60 @@ class GeoHATDataModule(pl.LightningDataModule):
     def __init__(
         self,
         dataset_paths: str | Path | Sequence[str | Path],
+        data: DatasetConfig | None = None,
         *,
-        horizon: int = 16,
         batch_size: int = 64,
         val_batch_size: int | None = None,
-        crop_size: int = 126,
-        random_crop: bool = True,
-        cameras: Sequence[str] | None = None,
-        val_fraction: float = 0.1,
-        split_seed: int = 0,
-        seed: int = 0,
         num_workers: int = 2,
         cache: Literal["auto", "ram", "mmap"] = "auto",
-        cache_dir: str | Path | None = None,
-        rgb_dtype: Literal["uint8", "float32"] = "uint8",
-        depth_noise_sigma_mm: float = 0.0,
-        depth_dropout_fraction: float = 0.0,
         progress: bool | None = None,
+        **data_overrides: Any,
     ) -> None:
+        """`data`: the loader knobs (DatasetConfig; keyword arguments override its fields, e.g.
+        horizon=8); the train split crops randomly unless data.random_crop is False, the
+        validation split always takes the centre crop. cache "auto": `choose_cache`."""
         super().__init__()
         paths = [dataset_paths] if isinstance(dataset_paths, (str, Path)) else list(dataset_paths)
         if not paths:
             raise ValueError("GeoHATDataModule: no dataset paths given")
         self.dataset_paths = [Path(p) for p in paths]
-        self.horizon = int(horizon)
+        self.data = (data or DatasetConfig(random_crop=True)).replace(**data_overrides)
         self.batch_size = int(batch_size)
         self.val_batch_size = int(val_batch_size or batch_size)
-        self.crop_size = int(crop_size)
-        self.random_crop = bool(random_crop)
-        self.cameras = list(cameras) if cameras is not None else None
-        self.val_fraction = float(val_fraction)
-        self.split_seed = int(split_seed)
-        self.seed = int(seed)
         self.num_workers = int(num_workers)
         self.cache = cache
-        self.cache_dir = cache_dir
-        self.rgb_dtype = rgb_dtype
-        self.depth_noise_sigma_mm = float(depth_noise_sigma_mm)
-        self.depth_dropout_fraction = float(depth_dropout_fraction)
         self.progress = progress
         self.train_set: GeoHATDataset | None = None
         self.val_set: GeoHATDataset | None = None
+
+    @property
+    def val_fraction(self) -> float:
+        return self.data.val_fraction
+
+    @property
+    def split_seed(self) -> int:
+        return self.data.split_seed
 
     @classmethod
     def from_config(
         cls,
         dataset_paths: str | Path | Sequence[str | Path],
-        training: Mapping[str, Any],
+        training: Any,
         **overrides: Any,
     ) -> GeoHATDataModule:
-        """From a loaded config's `training` section (`policy.load_train_config`)."""
+        """From a training section (`training.config.TrainingConfig`, or its dict): its loader
+        knobs, batch size and workers; `overrides` (not None) replace any of them."""
+        from geohat_data.training.config import TrainingConfig
+
+        section = (
+            training if isinstance(training, TrainingConfig) else TrainingConfig.from_dict(training)
+        )
         kwargs: dict[str, Any] = {
-            "horizon": training["horizon"],
-            "batch_size": training["batch_size"],
-            "crop_size": training["crop_size"],
-            "random_crop": training["random_crop"],
-            "cameras": training["cameras"],
-            "val_fraction": training["val_fraction"],
-            "seed": training["seed"],
-            "num_workers": training["num_workers"],
-            "depth_noise_sigma_mm": training["depth_noise_sigma_mm"],
-            "depth_dropout_fraction": training["depth_dropout_fraction"],
+            "batch_size": section.batch_size,
+            "num_workers": section.num_workers,
         }
         kwargs.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(dataset_paths, **kwargs)
+        return cls(dataset_paths, section.data, **kwargs)
 
     # ------------------------------------------------------------------------ datasets
     def _world_size(self) -> int:
@@ -173,34 +163,31 @@ class GeoHATDataModule(pl.LightningDataModule):
             return
         cache = self.cache
         if cache == "auto":
-            cache = choose_cache(self.dataset_paths, self.cameras, world_size=self._world_size())
-        common: dict[str, Any] = {
-            "horizon": self.horizon,
-            "val_fraction": self.val_fraction,
-            "split_seed": self.split_seed,
-            "crop_size": self.crop_size,
-            "rgb_dtype": self.rgb_dtype,
-            "seed": self.seed,
-            "cameras": self.cameras,
-            "cache": cache,
-            "cache_dir": self.cache_dir,
-            "progress": self.progress,
-        }
+            cache = choose_cache(
+                self.dataset_paths, self.data.cameras, world_size=self._world_size()
+            )
+        data = self.data.replace(cache=cache)
         self.train_set = GeoHATDataset(
             self.dataset_paths,
-            split="train",
-            random_crop=self.random_crop,
-            depth_noise_sigma_mm=self.depth_noise_sigma_mm,
-            depth_dropout_fraction=self.depth_dropout_fraction,
-            **common,
+            data.replace(split="train", random_crop=data.random_crop is not False),
+            progress=self.progress,
         )
         if len(self.train_set) == 0:
             raise ValueError(
                 f"{', '.join(map(str, self.dataset_paths))}: no training samples "
                 f"({self.train_set.num_episodes} training episodes)"
             )
-        if self.val_fraction > 0:
-            val = GeoHATDataset(self.dataset_paths, split="val", random_crop=False, **common)
+        if data.val_fraction > 0:
+            val = GeoHATDataset(
+                self.dataset_paths,
+                data.replace(
+                    split="val",
+                    random_crop=False,
+                    depth_noise_sigma_mm=0.0,
+                    depth_dropout_fraction=0.0,
+                ),
+                progress=self.progress,
+            )
             self.val_set = val if len(val) else None
         self.resolved_cache = cache
 
@@ -277,7 +264,7 @@ class GeoHATDataModule(pl.LightningDataModule):
         accelerator = getattr(getattr(trainer, "accelerator", None), "__class__", type(None))
         pin = torch.cuda.is_available() and "CUDA" in accelerator.__name__
         return DataLoader(
-            _BatchView(dataset),
+            BatchView(dataset),
             batch_size=None,
             sampler=sampler,
             num_workers=self.num_workers,

@@ -17,27 +17,27 @@ import lightning.pytorch as pl
 import torch
 
 from geohat_data.training.checkpoint import CHECKPOINT_KEY, build_policy
+from geohat_data.training.config import EMAConfig
+from geohat_data.training.meta import META_FORMAT, META_VERSION, RunMeta
 
-CHECKPOINT_FORMAT = "geohat-policy"
-CHECKPOINT_VERSION = 1
 # Validation draws its diffusion timesteps and noise from this seed (plus the batch index), so
 # validation losses of different steps compare the same draws.
 VAL_SEED = 1234
 
 
-def make_ema(parameters: list[torch.nn.Parameter], ema_cfg: Mapping[str, Any]) -> Any:
+def make_ema(parameters: list[torch.nn.Parameter], ema: EMAConfig) -> Any:
     """diffusers' EMAModel with the power-law warmup (decay = 1 - (1 + step / inv_gamma) ** -power,
     capped at max_value): diffusion_policy's and the paper's EMA (power 0.75)."""
     from diffusers.training_utils import EMAModel
 
     return EMAModel(
         parameters,
-        decay=float(ema_cfg["max_value"]),
-        min_decay=float(ema_cfg["min_value"]),
-        update_after_step=int(ema_cfg["update_after_step"]),
+        decay=float(ema.max_value),
+        min_decay=float(ema.min_value),
+        update_after_step=int(ema.update_after_step),
         use_ema_warmup=True,
-        inv_gamma=float(ema_cfg["inv_gamma"]),
-        power=float(ema_cfg["power"]),
+        inv_gamma=float(ema.inv_gamma),
+        power=float(ema.power),
     )
 
 
@@ -45,9 +45,7 @@ class GeoHATLitModule(pl.LightningModule):
     """Trains a GeoHATPolicy on GeoHATDataset batches.
 
     Args:
-        meta: the run description stored in every checkpoint: model_config, training_config,
-            state_dim, arm_dim, base_dim, camera_names, horizon, n_action_steps, crop_size,
-            rgb_dtype, pointmap, normalizers (GeoHATDataset.normalizers_dict()), datasets.
+        meta: the run description stored in every checkpoint (`meta.RunMeta`, or its dict).
         val_sample_batches: validation batches on which the EMA policy also samples actions
             (DDIM) and logs their MSE to the data (`val/action_mse`, normalized units).
         load_pretrained: load the model config's backbone weights file (a fresh run; a resumed
@@ -55,22 +53,26 @@ class GeoHATLitModule(pl.LightningModule):
     """
 
     def __init__(
-        self, meta: Mapping[str, Any], val_sample_batches: int = 1, load_pretrained: bool = False
+        self,
+        meta: RunMeta | Mapping[str, Any],
+        val_sample_batches: int = 1,
+        load_pretrained: bool = False,
     ) -> None:
         super().__init__()
-        self.meta = copy.deepcopy(dict(meta))
+        self.run = meta if isinstance(meta, RunMeta) else RunMeta.from_dict(meta)
+        self.meta = self.run.to_dict()
         # Stored as Lightning hyperparameters too (plain data), for LightningModule tooling.
         self.save_hyperparameters({"meta": self.meta, "val_sample_batches": val_sample_batches})
-        self.training_cfg = self.meta["training_config"]
+        self.training_cfg = self.run.training
         self.val_sample_batches = int(val_sample_batches)
-        self.policy = build_policy(self.meta, load_pretrained=load_pretrained)
+        self.policy = build_policy(self.run, load_pretrained=load_pretrained)
         # In named_parameters order, so the EMA's shadow list maps to the same names at load time.
         trainable = {id(p) for p in self.policy.trainable_parameters()}
         named = [(n, p) for n, p in self.policy.named_parameters() if id(p) in trainable]
         self._trainable_names = [n for n, _ in named]
         self._trainable = [p for _, p in named]
-        ema_cfg = self.training_cfg["ema"]
-        self.ema = make_ema(self._trainable, ema_cfg) if ema_cfg["enabled"] else None
+        ema_cfg = self.training_cfg.ema
+        self.ema = make_ema(self._trainable, ema_cfg) if ema_cfg.enabled else None
         self._ema_swapped = False
 
     # ------------------------------------------------------------------------ EMA helpers
@@ -115,24 +117,24 @@ class GeoHATLitModule(pl.LightningModule):
     def configure_optimizers(self) -> dict[str, Any]:
         from diffusers.optimization import get_scheduler
 
-        opt_cfg = self.training_cfg["optimizer"]
-        if opt_cfg["name"] != "adamw":
-            raise ValueError(f"training/optimizer/name {opt_cfg['name']!r}: only 'adamw' is known")
+        opt_cfg = self.training_cfg.optimizer
+        if opt_cfg.name != "adamw":
+            raise ValueError(f"training/optimizer/name {opt_cfg.name!r}: only 'adamw' is known")
         optimizer = torch.optim.AdamW(
             self._trainable,
-            lr=float(opt_cfg["lr"]),
-            betas=tuple(opt_cfg["betas"]),
-            eps=float(opt_cfg["eps"]),
-            weight_decay=float(opt_cfg["weight_decay"]),
+            lr=float(opt_cfg.lr),
+            betas=tuple(opt_cfg.betas),
+            eps=float(opt_cfg.eps),
+            weight_decay=float(opt_cfg.weight_decay),
         )
-        sched_cfg = self.training_cfg["lr_scheduler"]
+        sched_cfg = self.training_cfg.lr_scheduler
         total = (
-            self.trainer.max_steps if self.trainer.max_steps > 0 else self.training_cfg["max_steps"]
+            self.trainer.max_steps if self.trainer.max_steps > 0 else self.training_cfg.max_steps
         )
         scheduler = get_scheduler(
-            sched_cfg["name"],
+            sched_cfg.name,
             optimizer,
-            num_warmup_steps=int(sched_cfg["warmup_steps"]),
+            num_warmup_steps=int(sched_cfg.warmup_steps),
             num_training_steps=int(total),
         )
         return {
@@ -172,8 +174,8 @@ class GeoHATLitModule(pl.LightningModule):
         payload = copy.deepcopy(self.meta)
         payload.update(
             {
-                "format": CHECKPOINT_FORMAT,
-                "version": CHECKPOINT_VERSION,
+                "format": META_FORMAT,
+                "version": META_VERSION,
                 "global_step": int(self.global_step),
                 "ema": None,
             }

@@ -27,6 +27,8 @@ from typing import Any
 import torch
 
 from geohat_data.config import ConfigError
+from geohat_data.training.config import TrainingConfig, load_train_config
+from geohat_data.training.meta import RunMeta
 
 LAST_CHECKPOINT = "last.ckpt"
 # Run-defining keys of the checkpoint payload: a rerun on the same folder must agree on these.
@@ -105,7 +107,7 @@ def _expected_world_size(devices: Any, accelerator: str) -> int:
 def _load_config(
     config: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None
 ) -> tuple[dict[str, Any], str]:
-    from geohat_data.policy import PolicyConfig, load_train_config
+    from geohat_data.policy import PolicyConfig
 
     if isinstance(config, Mapping):
         cfg = copy.deepcopy(dict(config))
@@ -255,34 +257,30 @@ def train(
 
     Returns a TrainResult; the checkpoint alone rebuilds the policy (`load_policy`).
     """
-    import lightning.pytorch as pl
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
-    from lightning.pytorch.loggers import CSVLogger
-
     from geohat_data.training.datamodule import GeoHATDataModule, choose_cache
     from geohat_data.training.module import GeoHATLitModule
 
     t0 = time.perf_counter()
     cfg, config_name = _load_config(config, overrides)
-    training = cfg["training"]
-    if max_steps is not None:
-        training["max_steps"] = int(max_steps)
-    if batch_size is not None:
-        training["batch_size"] = int(batch_size)
-    if num_workers is not None:
-        training["num_workers"] = int(num_workers)
+    changes = {
+        k: int(v)
+        for k, v in (
+            ("max_steps", max_steps),
+            ("batch_size", batch_size),
+            ("num_workers", num_workers),
+        )
+        if v is not None
+    }
+    training = TrainingConfig.from_dict(cfg["training"]).replace(**changes)
     if backbone_weights is not None:
         cfg["model"]["vision"]["weights"] = str(backbone_weights)
-    total_steps = int(training["max_steps"])
 
     out = Path(out_dir)
-    ckpt_dir = out / "checkpoints"
-    last = ckpt_dir / LAST_CHECKPOINT
+    last = out / "checkpoints" / LAST_CHECKPOINT
     if last.exists() and not resume:
         raise FileExistsError(
             f"{out}: holds a run ({last}); rerun with resume to continue it, or choose a new folder"
         )
-
     paths = [dataset_paths] if isinstance(dataset_paths, (str, Path)) else list(dataset_paths)
     paths = [Path(p) for p in paths]
     for p in paths:
@@ -290,113 +288,46 @@ def train(
             raise FileNotFoundError(f"{p}: no such dataset")
     world = _expected_world_size(devices, accelerator)
     if cache == "auto":
-        cache = choose_cache(paths, training["cameras"], world_size=world)
+        cache = choose_cache(paths, training.data.cameras, world_size=world)
     dm = GeoHATDataModule.from_config(
         paths, training, cache=cache, cache_dir=cache_dir, progress=None if progress else False
     )
     dm.setup("fit")
-    train_set = dm.train_set
-    assert train_set is not None
-    meta = {
-        "config_name": config_name,
-        "description": cfg.get("description", ""),
-        "model_config": cfg["model"],
-        "training_config": training,
-        "state_dim": dm.state_dim,
-        "arm_dim": dm.arm_dim,
-        "base_dim": dm.base_dim,
-        "camera_names": dm.camera_names,
-        "horizon": int(training["horizon"]),
-        "n_action_steps": int(training["n_action_steps"]),
-        "crop_size": int(training["crop_size"]),
-        "rgb_dtype": train_set.rgb_dtype,
-        "image_size": list(train_set.image_size),
-        "pointmap": {
-            "scale": train_set.pointmap_scale,
-            "max_depth_m": train_set.max_depth_m,
-            "quant_scale": _pointmap_quant_scale(paths),
-        },
-        "normalizers": dm.normalizers_dict(),
-        "datasets": dm.dataset_summary(),
-        "split": {
-            "val_fraction": dm.val_fraction,
-            "split_seed": dm.split_seed,
-            "train_episodes": train_set.num_episodes,
-            "val_episodes": dm.val_set.num_episodes if dm.val_set is not None else 0,
-            "train_samples": len(train_set),
-            "val_samples": len(dm.val_set) if dm.val_set is not None else 0,
-        },
-    }
-    start_step = _check_resume(last, meta) if last.exists() else 0
+    meta = _run_meta(dm, cfg, config_name, training, paths)
+    start_step = _check_resume(last, meta.to_dict()) if last.exists() else 0
 
-    pl.seed_everything(int(training["seed"]) + start_step, workers=True, verbose=False)
+    pl_seed(training.seed + start_step)
     module = GeoHATLitModule(
         meta, val_sample_batches=val_sample_batches, load_pretrained=not start_step
     )
-
     out.mkdir(parents=True, exist_ok=True)
     if not (out / "run.json").exists():
+        summary = meta.to_dict()
         (out / "run.json").write_text(
             json.dumps(
-                {k: meta[k] for k in meta if k not in ("normalizers", "datasets")}
-                | {"datasets": [d["path"] for d in meta["datasets"]]},
+                {k: summary[k] for k in summary if k not in ("normalizers", "datasets")}
+                | {"datasets": [d["path"] for d in summary["datasets"]]},
                 indent=2,
             )
         )
-
     prec = resolve_precision(
-        precision if precision is not None else training["precision"], accelerator
+        precision if precision is not None else training.precision, accelerator
     )
-    every = int(training["checkpoint_every_steps"])
-    ckpt_cb = ModelCheckpoint(
-        dirpath=ckpt_dir,
-        filename="step{step:07d}",
-        auto_insert_metric_name=False,
-        save_last=True,
-        save_top_k=0,
-        every_n_train_steps=every,
-    )
-    cbs: list[Any] = [ckpt_cb, LearningRateMonitor(logging_interval="step")]
-    if dm.has_val:
-        cbs.append(
-            ModelCheckpoint(
-                dirpath=ckpt_dir,
-                filename="best",
-                monitor="val/loss",
-                mode="min",
-                save_top_k=1,
-                auto_insert_metric_name=False,
-                enable_version_counter=False,
-            )
-        )
-    monitor = _RunMonitor.make(int(training["batch_size"]))
-    cbs.append(monitor)
-    cbs.extend(callbacks)
-    val_every = int(training["val_every_steps"])
-    # Lightning warns when an epoch has fewer batches than the logging interval (small datasets).
-    batches_per_epoch = max(1, len(train_set) // (int(training["batch_size"]) * world))
-    log_every = max(1, min(int(training["log_every_steps"]), batches_per_epoch))
-    trainer = pl.Trainer(
+    trainer, monitor = _make_trainer(
+        training,
+        dm,
+        out,
+        world,
         accelerator=accelerator,
         devices=devices,
         strategy=strategy,
         precision=prec,
-        max_steps=total_steps,
-        max_epochs=-1,
-        max_time={"seconds": float(max_time_s)} if max_time_s else None,
-        val_check_interval=val_every if dm.has_val else None,
-        check_val_every_n_epoch=None,
-        limit_val_batches=limit_val_batches if dm.has_val else 0,
-        num_sanity_val_steps=0,
-        log_every_n_steps=log_every,
-        gradient_clip_val=training.get("grad_clip_norm"),
-        callbacks=cbs,
-        logger=CSVLogger(str(out), name="logs"),
-        default_root_dir=str(out),
-        enable_progress_bar=progress,
-        enable_model_summary=progress,
-        use_distributed_sampler=False,
+        max_time_s=max_time_s,
+        limit_val_batches=limit_val_batches,
+        progress=progress,
+        callbacks=callbacks,
     )
+    total_steps = training.max_steps
     if start_step >= total_steps:
         # Nothing left to do; Lightning would still rebuild the loaders and write a checkpoint.
         train_loss = None
@@ -435,6 +366,125 @@ def train(
         summary.pop("loss_history")
         (out / "train_summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return result
+
+
+def pl_seed(seed: int) -> None:
+    """Seed Python, numpy and torch (and dataloader workers) as Lightning does."""
+    import lightning.pytorch as pl
+
+    pl.seed_everything(int(seed), workers=True, verbose=False)
+
+
+def _run_meta(
+    dm: Any, cfg: Mapping[str, Any], config_name: str, training: TrainingConfig, paths: list[Path]
+) -> RunMeta:
+    """The run's RunMeta from its configs and the loaded data module."""
+    from geohat_data.policy.config import PolicyConfig
+
+    train_set = dm.train_set
+    assert train_set is not None
+    return RunMeta(
+        config_name=config_name,
+        description=cfg.get("description", ""),
+        model=PolicyConfig.from_dict(cfg["model"]),
+        training=training,
+        state_dim=dm.state_dim,
+        arm_dim=dm.arm_dim,
+        base_dim=dm.base_dim,
+        camera_names=dm.camera_names,
+        rgb_dtype=train_set.rgb_dtype,
+        image_size=list(train_set.image_size),
+        pointmap={
+            "scale": train_set.pointmap_scale,
+            "max_depth_m": train_set.max_depth_m,
+            "quant_scale": _pointmap_quant_scale(paths),
+        },
+        normalizers=dm.normalizers_dict(),
+        datasets=dm.dataset_summary(),
+        split={
+            "val_fraction": dm.val_fraction,
+            "split_seed": dm.split_seed,
+            "train_episodes": train_set.num_episodes,
+            "val_episodes": dm.val_set.num_episodes if dm.val_set is not None else 0,
+            "train_samples": len(train_set),
+            "val_samples": len(dm.val_set) if dm.val_set is not None else 0,
+        },
+    )
+
+
+def _make_trainer(
+    training: TrainingConfig,
+    dm: Any,
+    out: Path,
+    world: int,
+    *,
+    accelerator: str,
+    devices: Any,
+    strategy: str,
+    precision: str,
+    max_time_s: float | None,
+    limit_val_batches: int | float,
+    progress: bool,
+    callbacks: Sequence[Any],
+) -> tuple[Any, Any]:
+    """(Lightning Trainer, throughput monitor) of a run: periodic and best checkpoints, the
+    learning rate and CSV logs, validation every val_every_steps."""
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    ckpt_dir = out / "checkpoints"
+    cbs: list[Any] = [
+        ModelCheckpoint(
+            dirpath=ckpt_dir,
+            filename="step{step:07d}",
+            auto_insert_metric_name=False,
+            save_last=True,
+            save_top_k=0,
+            every_n_train_steps=training.checkpoint_every_steps,
+        ),
+        LearningRateMonitor(logging_interval="step"),
+    ]
+    if dm.has_val:
+        cbs.append(
+            ModelCheckpoint(
+                dirpath=ckpt_dir,
+                filename="best",
+                monitor="val/loss",
+                mode="min",
+                save_top_k=1,
+                auto_insert_metric_name=False,
+                enable_version_counter=False,
+            )
+        )
+    monitor = _RunMonitor.make(training.batch_size)
+    cbs.append(monitor)
+    cbs.extend(callbacks)
+    # Lightning warns when an epoch has fewer batches than the logging interval (small datasets).
+    batches_per_epoch = max(1, len(dm.train_set) // (training.batch_size * world))
+    log_every = max(1, min(training.log_every_steps, batches_per_epoch))
+    trainer = pl.Trainer(
+        accelerator=accelerator,
+        devices=devices,
+        strategy=strategy,
+        precision=precision,
+        max_steps=training.max_steps,
+        max_epochs=-1,
+        max_time={"seconds": float(max_time_s)} if max_time_s else None,
+        val_check_interval=training.val_every_steps if dm.has_val else None,
+        check_val_every_n_epoch=None,
+        limit_val_batches=limit_val_batches if dm.has_val else 0,
+        num_sanity_val_steps=0,
+        log_every_n_steps=log_every,
+        gradient_clip_val=training.grad_clip_norm,
+        callbacks=cbs,
+        logger=CSVLogger(str(out), name="logs"),
+        default_root_dir=str(out),
+        enable_progress_bar=progress,
+        enable_model_summary=progress,
+        use_distributed_sampler=False,
+    )
+    return trainer, monitor
 
 
 def _pointmap_quant_scale(paths: Sequence[Path]) -> float | None:
