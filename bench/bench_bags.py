@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))  # tests.helpers writes the bags
 
 import geohat_data.sources.bags.convert as bag_convert  # noqa: E402
 from geohat_data.sources.bags import convert_bags, convert_recording, find_recordings, load_bag_map  # noqa: E402
-from geohat_data.sources.bags.convert import _worker_init  # noqa: E402
+from geohat_data.sources.bags.convert import worker_init  # noqa: E402
 from geohat_data.store.writer import EpisodeWriter  # noqa: E402
 from tests.helpers.bags import write_bag  # noqa: E402
 
@@ -96,7 +96,7 @@ def run_format(fmt: str, args: argparse.Namespace, tmp: Path) -> None:
     bare_read_s(folder)  # page cache warm for everyone
 
     t_base, c_base, _ = best_of(args.repeat, lambda: bare_read_s(folder))
-    _worker_init()
+    worker_init()
 
     def decode_all():
         return [convert_recording(r, bag_map) for r in recs]
@@ -145,12 +145,12 @@ def run_format(fmt: str, args: argparse.Namespace, tmp: Path) -> None:
     cores = os.cpu_count() or 1
     t_default, c_default, _ = best_of(args.repeat, end_to_end(None))
     # The pool lines force the worker pool, which the default skips for under 3 recordings.
-    min_pool, bag_convert._MIN_POOL_RECORDINGS = bag_convert._MIN_POOL_RECORDINGS, 0
+    min_pool, bag_convert.MIN_POOL_RECORDINGS = bag_convert.MIN_POOL_RECORDINGS, 0
     try:
         t_all, c_all, _ = best_of(args.repeat, end_to_end(args.workers))
         t_all2, c_all2, _ = best_of(args.repeat, end_to_end(cores))
     finally:
-        bag_convert._MIN_POOL_RECORDINGS = min_pool
+        bag_convert.MIN_POOL_RECORDINGS = min_pool
 
     def line(label: str, secs: float, cpu: float) -> str:
         return (

@@ -7,11 +7,9 @@ lists a bag's topics so a topic map (`pipelines/real/*.yaml`) can be written for
 from geohat_data.sources.bags.convert import (
     BagConvertError,
     BagConvertReport,
-    BagMap,
     RecordingResult,
     convert_bags,
     convert_recording,
-    load_bag_map,
 )
 from geohat_data.sources.bags.reader import (
     BagError,
@@ -21,6 +19,7 @@ from geohat_data.sources.bags.reader import (
     inspect_recording,
     recording_digest,
 )
+from geohat_data.sources.bags.topic_map import BagMap, load_bag_map
 
 __all__ = [
     "BagConvertError",

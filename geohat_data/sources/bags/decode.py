@@ -56,6 +56,13 @@ _BYTES_PER_PIXEL = {
 }
 
 
+def use_one_thread() -> None:
+    """Keep OpenCV's codecs and resizes on one thread (a worker process per core: no nested
+    thread pools)."""
+    if _CV2 is not None:
+        _CV2.setNumThreads(1)
+
+
 class DecodeError(ValueError):
     """A message cannot be decoded; the message names the topic and what is wrong."""
 
