@@ -232,6 +232,65 @@ def _todo(
     return todo
 
 
+class _Sink:
+    """The dataset side of `convert_bags`: opens an existing store (and what it already holds),
+    writes each converted recording's missing segments in turn, creating the store on the first
+    one, and counts every result in the report."""
+
+    def __init__(self, out: Path, bag_map: BagMap, task: str, report: BagConvertReport) -> None:
+        from geohat_data.store.writer import EpisodeWriter
+
+        self.out, self.map, self.task, self.report = out, bag_map, task, report
+        self.writer: EpisodeWriter | None = None
+        self.done: dict[str, tuple[set[int], int]] = {}
+        if (out / "zarr.json").is_file():
+            self.writer = EpisodeWriter(
+                out, embodiment=bag_map.embodiment, cameras=bag_map.camera_sizes(), task=task
+            )
+            self.done = _existing_segments(self.writer.episode_meta())
+
+    def write(self, result: RecordingResult) -> None:
+        from geohat_data.store.writer import EpisodeWriter
+
+        report, bag_map = self.report, self.map
+        name = result.recording.name
+        if not result.ok:
+            report.failed += 1
+            report.failures.append({"recording": str(result.recording.path), "error": result.error})
+            return
+        have = self.done.get(result.digest, (set(), 0))[0]
+        if self.writer is None:
+            self.writer = EpisodeWriter(
+                self.out,
+                embodiment=bag_map.embodiment,
+                cameras={
+                    cam: {**info, "crop_resize": result.episodes[0].meta["cameras"][cam]}
+                    for cam, info in bag_map.camera_sizes().items()
+                },
+                task=self.task,
+                source=SOURCE_NAME,
+                attrs={"conversion": {SOURCE_NAME: bag_map.spec}},
+            )
+            report.store_created = True
+        written = 0
+        for ep in result.episodes:
+            if int(ep.meta["segment"]) in have:
+                continue
+            ep.meta["task"] = self.task
+            self.writer.append(ep)
+            written += 1
+            report.steps += ep.length
+            report.recorded_s += ep.length / bag_map.embodiment.control_hz
+        report.converted += 1
+        report.episodes += written
+        report.syncs[str(result.recording.path)] = result.sync
+        report.lines.append(_sync_line(name, result.sync, len(result.episodes)))
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
 def convert_bags(
     inputs: str | Path | Sequence[str | Path],
     out_path: str | Path,
@@ -255,8 +314,6 @@ def convert_bags(
     """
     from tqdm import tqdm
 
-    from geohat_data.store.writer import EpisodeWriter
-
     t_start = time.perf_counter()
     bag_map = load_bag_map(config)
     paths = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
@@ -277,16 +334,9 @@ def convert_bags(
         task = _default_task(out, paths, bag_map)
     report.recordings = len(recordings) + len(problems)
 
-    writer: EpisodeWriter | None = None
-    done: dict[str, tuple[set[int], int]] = {}
-    if (out / "zarr.json").is_file():
-        writer = EpisodeWriter(
-            out, embodiment=bag_map.embodiment, cameras=bag_map.camera_sizes(), task=task
-        )
-        done = _existing_segments(writer.episode_meta())
-
+    sink = _Sink(out, bag_map, task, report)
     try:
-        todo = _todo(recordings, done, report, full_hash=full_hash)
+        todo = _todo(recordings, sink.done, report, full_hash=full_hash)
         cores = os.cpu_count() or 1
         # By default the writer keeps one core: decoding on the others overlaps with writing.
         # For a few recordings one process is faster: starting workers and filling the
@@ -301,43 +351,8 @@ def convert_bags(
         bar = tqdm(total=len(todo), desc="bags", unit="rec", disable=not progress)
 
         def consume(result: RecordingResult) -> None:
-            nonlocal writer
             bar.update(1)
-            name = result.recording.name
-            if not result.ok:
-                report.failed += 1
-                report.failures.append(
-                    {"recording": str(result.recording.path), "error": result.error}
-                )
-                bar.set_postfix(ok=report.converted, failed=report.failed, refresh=False)
-                return
-            have = done.get(result.digest, (set(), 0))[0]
-            if writer is None:
-                writer = EpisodeWriter(
-                    out,
-                    embodiment=bag_map.embodiment,
-                    cameras={
-                        cam: {**info, "crop_resize": result.episodes[0].meta["cameras"][cam]}
-                        for cam, info in bag_map.camera_sizes().items()
-                    },
-                    task=task,
-                    source=SOURCE_NAME,
-                    attrs={"conversion": {SOURCE_NAME: bag_map.spec}},
-                )
-                report.store_created = True
-            written = 0
-            for ep in result.episodes:
-                if int(ep.meta["segment"]) in have:
-                    continue
-                ep.meta["task"] = task
-                writer.append(ep)
-                written += 1
-                report.steps += ep.length
-                report.recorded_s += ep.length / bag_map.embodiment.control_hz
-            report.converted += 1
-            report.episodes += written
-            report.syncs[str(result.recording.path)] = result.sync
-            report.lines.append(_sync_line(name, result.sync, len(result.episodes)))
+            sink.write(result)
             bar.set_postfix(ok=report.converted, failed=report.failed, refresh=False)
 
         if in_process:
@@ -348,8 +363,7 @@ def convert_bags(
             _run_pool(todo, bag_map, n_workers, consume)
         bar.close()
     finally:
-        if writer is not None:
-            writer.close()
+        sink.close()
     report.wall_s = time.perf_counter() - t_start
     return report
 
