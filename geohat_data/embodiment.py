@@ -12,7 +12,7 @@ the names from (terms, extras) and `state_composition` recovers (terms, extras) 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -133,19 +133,24 @@ class Embodiment:
 
 
 def state_names(
-    embodiment: Embodiment, terms: Sequence[str], extras: Sequence[str] = ()
+    embodiment: Embodiment,
+    terms: Sequence[str],
+    extras: Sequence[str] = (),
+    *,
+    extra_dims: Mapping[str, int] | None = None,
 ) -> list[str]:
     """The names of a state made of `terms` (the embodiment's names of each) then the privileged
-    `extras` (`<extra>_<i>`). ValueError names an unknown term or extra."""
+    `extras` (`<extra>_<i>`), each of the width `extra_dims` gives (default
+    PRIVILEGED_EXTRA_DIMS; a recording may hold other obs/extra terms). ValueError names an
+    unknown term or extra."""
+    dims = PRIVILEGED_EXTRA_DIMS if extra_dims is None else extra_dims
     names: list[str] = []
     for term in terms:
         names += embodiment.term_names(term)
     for extra in extras:
-        if extra not in PRIVILEGED_EXTRA_DIMS:
-            raise ValueError(
-                f"unknown privileged extra {extra!r} (known: {sorted(PRIVILEGED_EXTRA_DIMS)})"
-            )
-        names += [f"{extra}_{i}" for i in range(PRIVILEGED_EXTRA_DIMS[extra])]
+        if extra not in dims:
+            raise ValueError(f"unknown privileged extra {extra!r} (known: {sorted(dims)})")
+        names += [f"{extra}_{i}" for i in range(int(dims[extra]))]
     return names
 
 

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import h5py
 import numpy as np
 
-from geohat_data.embodiment import PRIVILEGED_EXTRA_DIMS, Embodiment, state_names
+from geohat_data.embodiment import Embodiment, state_names
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.geometry import pointmap_from_depth
 from geohat_data.robots import fetch
@@ -27,21 +27,18 @@ SOURCE_NAME = "maniskill_h5"
 def dataset_state_names(
     traj: Trajectory, embodiment: Embodiment, options: H5ConvertOptions
 ) -> list[str]:
-    """The state names `options` give (terms, then privileged extras), with each extra checked
-    to be recorded in `traj` at the width its state term has."""
+    """The state names `options` give: the terms, then each privileged extra recorded in
+    `traj` (obs/extra/<extra>, any name) at the width the recording has."""
+    widths = {
+        extra: int(np.prod(traj.extra_dataset(extra).shape[1:], dtype=np.int64))
+        for extra in options.privileged_extras
+    }
     try:
-        names = state_names(embodiment, options.state_terms, options.privileged_extras)
+        return state_names(
+            embodiment, options.state_terms, options.privileged_extras, extra_dims=widths
+        )
     except ValueError as exc:
         raise H5ConvertError(str(exc)) from None
-    for term in options.privileged_extras:
-        ds = traj.extra_dataset(term)
-        width = int(np.prod(ds.shape[1:], dtype=np.int64))
-        if width != PRIVILEGED_EXTRA_DIMS[term]:
-            raise H5ConvertError(
-                f"{traj.recording.path}: {traj.group.name}/obs/extra/{term} has {width} values "
-                f"per step; the state term has {PRIVILEGED_EXTRA_DIMS[term]}"
-            )
-    return names
 
 
 def build_episode(
