@@ -40,13 +40,12 @@ from geohat_data.arrays import to_numpy
 from geohat_data.embodiment import Embodiment
 from geohat_data.robots import fetch
 from geohat_data.sim.observe import FrameRecorder
+from geohat_data.sim.rollout import Slot, run_episodes
 from geohat_data.sim.runtime import (
-    batch_flags,
     limit_worker_threads,
     make_env,
     num_envs_of,
     plan_env_batching,
-    reset_envs,
     stop_workers,
     worker_messages,
 )
@@ -275,6 +274,88 @@ def executed_actions(raw: Any, spec: RolloutSpec) -> tuple[np.ndarray, np.ndarra
     return executed, np.sum(executed != raw, axis=1)
 
 
+class _CollectHooks:
+    """The collector's side of the episode loop: the expert acts, the recorder records, the
+    episode filter judges, results go to `emit`."""
+
+    def __init__(
+        self, env: Any, expert: Any, spec: RolloutSpec, emit: Callable[[RolloutResult], None]
+    ) -> None:
+        num_envs = num_envs_of(env)
+        self.env, self.expert, self.spec, self.emit = env, expert, spec, emit
+        self.recorder = FrameRecorder(
+            num_envs, spec.cameras, list(spec.state_terms), list(spec.privileged_extras)
+        )
+        self.filter_type = spec.episode_filter.get("type", "success")
+        self.judge = _label_judge(spec, env) if self.filter_type == "mshab_label" else None
+        self.history = InfoHistory(num_envs) if self.judge is not None else None
+        self.clipped = np.zeros(num_envs, dtype=np.int64)
+        self.running: set[int] = set()
+
+    def on_start(self, obs: Any, reset_ids: list[int], started_slots: dict[int, Slot]) -> None:
+        started = list(started_slots)
+        self.expert.reset(self.env, obs, np.array(reset_ids))
+        self.recorder.observe(obs, started)
+        self.clipped[started] = 0
+        self.running |= set(started)
+        if self.history is not None:
+            self.history.begin(started)
+            self.history.trim(self.running)
+
+    def act(self, obs: Any, active: list[int]) -> np.ndarray:
+        raw = np.asarray(self.expert.act(self.env, obs), dtype=np.float32)
+        executed, clipped = executed_actions(raw.reshape(len(self.clipped), -1), self.spec)
+        self.clipped += clipped
+        return executed
+
+    def on_step(
+        self, actions: np.ndarray, obs: Any, info: Any, success: np.ndarray, active: list[int]
+    ) -> None:
+        self.recorder.act(actions, success, active)
+        if self.history is not None:
+            self.history.append(info)
+
+    def on_continue(self, obs: Any, still: list[int]) -> None:
+        self.recorder.observe(obs, still)
+
+    def on_end(self, i: int, slot: Slot, obs: Any) -> None:
+        """Judge env i's finished episode and emit it."""
+        spec, k = self.spec, slot.first_success
+        label = None
+        if self.judge is not None:
+            success = np.array(self.recorder.buffers[i].success, dtype=bool)
+            keep, label = self.judge(success, self.history.episode(i))  # type: ignore[union-attr]
+            reason = "" if keep else f"MS-HAB label '{label}' not accepted"
+        elif self.filter_type == "none":
+            keep, reason = True, ""
+        else:
+            keep = k is not None
+            reason = "" if keep else f"no success within {spec.max_steps} steps"
+        last = k if (k is not None and spec.truncate_at_success) else slot.steps - 1
+        meta: dict[str, Any] = {
+            "seed": int(slot.job),
+            "attempt_steps": int(slot.steps),
+            "success_step": k,
+            "truncated_at_success": bool(k is not None and spec.truncate_at_success),
+            "actions_clipped": int(self.clipped[i]),
+        }
+        if label is not None:
+            meta["mshab_label"] = label
+        key = scene = None
+        if slot.origin is not None:
+            meta["mshab"] = slot.origin
+            key = tuple(int(slot.origin[n]) for n in PROVENANCE_KEY_FIELDS)
+            scene = slot.origin.get("build_config_name")
+        episode = self.recorder.finish(i, last, meta) if keep else None
+        self.recorder.clear([i])
+        self.running.discard(i)
+        self.emit(RolloutResult(int(slot.job), keep, slot.steps, k, episode, reason, key, scene))
+
+
+# The episode identity of a planner's origin record (MS-HAB: scene, task plan, spawn).
+PROVENANCE_KEY_FIELDS = ("build_config_idx", "task_plan_idx", "spawn_selection_idx")
+
+
 def run_rollouts(
     env: Any,
     expert: Any,
@@ -284,129 +365,19 @@ def run_rollouts(
     planner: Any = None,
 ) -> int:
     """Roll out episodes on every env of a (batched) env until `next_seed` returns None and all
-    running episodes are done. `planner` (see `make_planner`) chooses each reset's episodes and
-    says where they came from. Returns the number of env steps taken (of envs with work)."""
-    import torch
-
-    num_envs = num_envs_of(env)
-    recorder = FrameRecorder(
-        num_envs, spec.cameras, list(spec.state_terms), list(spec.privileged_extras)
+    running episodes are done (`rollout.run_episodes`). `planner` (see `make_planner`) chooses
+    each reset's episodes and says where they came from. Returns the env steps taken (of envs
+    with work)."""
+    return run_episodes(
+        env,
+        _CollectHooks(env, expert, spec, emit),
+        next_seed,
+        int,
+        max_steps=spec.max_steps,
+        stop_at_success=spec.stops_at_success,
+        full_resets=spec.full_resets,
+        planner=planner,
     )
-    filter_type = spec.episode_filter.get("type", "success")
-    judge = _label_judge(spec, env) if filter_type == "mshab_label" else None
-    history = InfoHistory(num_envs) if judge is not None else None
-    full = spec.full_resets and num_envs > 1
-    seeds: list[int | None] = [next_seed() for _ in range(num_envs)]
-    steps = np.zeros(num_envs, dtype=np.int64)
-    clipped_count = np.zeros(num_envs, dtype=np.int64)
-    origin: list[dict[str, Any] | None] = [None] * num_envs
-
-    def reset(env_ids: list[int] | None) -> Any:
-        """Reset `env_ids` (None: all) with their seeds; start recording those with work."""
-        ids = list(range(num_envs)) if env_ids is None else env_ids
-        ids_seeds = [seeds[i] for i in ids]
-        options = planner.reset_options(env, ids_seeds, env_ids) if planner is not None else None
-        obs = reset_envs(env, ids_seeds, env_ids, options)
-        expert.reset(env, obs, np.array(ids))
-        fresh = [i for i in ids if seeds[i] is not None]
-        recorder.observe(obs, fresh)
-        if history is not None:
-            history.begin(fresh)
-        for i in fresh:
-            origin[i] = planner.episode_meta(env, i) if planner is not None else None
-        return obs
-
-    def finish(i: int) -> RolloutResult:
-        """Judge env i's finished episode and turn it into a result."""
-        k = recorder.first_success(i)
-        label = None
-        if judge is not None:
-            success = np.array(recorder.buffers[i].success, dtype=bool)
-            keep, label = judge(success, history.episode(i))  # type: ignore[union-attr]
-            reason = "" if keep else f"MS-HAB label '{label}' not accepted"
-        elif filter_type == "none":
-            keep, reason = True, ""
-        else:
-            keep = k is not None
-            reason = "" if keep else f"no success within {spec.max_steps} steps"
-        last = k if (k is not None and spec.truncate_at_success) else int(steps[i]) - 1
-        meta: dict[str, Any] = {
-            "seed": int(seeds[i]),  # type: ignore[arg-type]
-            "attempt_steps": int(steps[i]),
-            "success_step": k,
-            "truncated_at_success": bool(k is not None and spec.truncate_at_success),
-            "actions_clipped": int(clipped_count[i]),
-        }
-        if label is not None:
-            meta["mshab_label"] = label
-        key = scene = None
-        if origin[i] is not None:
-            meta["mshab"] = origin[i]
-            key = (
-                origin[i]["build_config_idx"],
-                origin[i]["task_plan_idx"],
-                origin[i]["spawn_selection_idx"],
-            )
-            scene = origin[i].get("build_config_name")
-        episode = recorder.finish(i, last, meta) if keep else None
-        return RolloutResult(int(seeds[i]), keep, int(steps[i]), k, episode, reason, key, scene)  # type: ignore[arg-type]
-
-    if all(s is None for s in seeds):
-        return 0
-    obs = reset(None)
-    active = [i for i in range(num_envs) if seeds[i] is not None]
-    total_steps = 0
-    stop_early = spec.stops_at_success
-    while active:
-        raw = np.asarray(expert.act(env, obs), dtype=np.float32).reshape(num_envs, -1)
-        executed, clipped = executed_actions(raw, spec)
-        clipped_count += clipped
-        obs, _, _, _, info = env.step(torch.from_numpy(executed) if num_envs > 1 else executed[0])
-        success = batch_flags(info["success"], num_envs)
-        recorder.act(executed, success, active)
-        if history is not None:
-            history.append(info)
-        steps[active] += 1
-        total_steps += len(active)
-        done = [
-            i
-            for i in active
-            if steps[i] >= spec.max_steps or (stop_early and recorder.first_success(i) is not None)
-        ]
-        for i in done:
-            emit(finish(i))
-        still = [i for i in active if i not in done]
-        if still:
-            recorder.observe(obs, still)
-        if not done:
-            continue
-        recorder.clear(done)
-        if full:
-            if still:  # cannot happen: same start, same length
-                raise RuntimeError(f"envs {still} still running at a full reset")
-            steps[:] = 0
-            clipped_count[:] = 0
-            seeds = [next_seed() for _ in range(num_envs)]
-            if history is not None:
-                history.steps, history.offset = [], 0
-            if all(s is None for s in seeds):
-                break
-            obs = reset(None)
-            active = [i for i in range(num_envs) if seeds[i] is not None]
-            continue
-        fresh = []
-        for i in done:
-            seeds[i] = next_seed()
-            steps[i] = 0
-            clipped_count[i] = 0
-            if seeds[i] is not None:
-                fresh.append(i)
-        if fresh:
-            obs = reset(fresh)
-        active = still + fresh
-        if history is not None:
-            history.trim(active)
-    return total_steps
 
 
 # ------------------------------------------------------------------------ worker processes
@@ -543,7 +514,7 @@ def _episode_key(meta: Mapping[str, Any]) -> tuple[int, ...] | None:
     if not isinstance(m, Mapping):
         return None
     try:
-        return (int(m["build_config_idx"]), int(m["task_plan_idx"]), int(m["spawn_selection_idx"]))
+        return tuple(int(m[n]) for n in PROVENANCE_KEY_FIELDS)
     except (KeyError, TypeError, ValueError):
         return None
 

@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 
 from geohat_data.embodiment import Embodiment
+from geohat_data.sim.rollout import Slot, run_episodes
+from geohat_data.sim.runtime import num_envs_of
 
 EVAL_SEED_OFFSET = 10_000_000
 RUN_SEED_STRIDE = 100_000
@@ -158,6 +160,96 @@ def _write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
     imageio.mimwrite(path, frames, fps=fps, codec="libx264", quality=8, macro_block_size=1)
 
 
+class _EvalHooks:
+    """The evaluator's side of the episode loop: the policy acts (receding horizon), depth
+    corruptions draw from per-episode generators, videos are recorded, results go to `emit`."""
+
+    def __init__(
+        self,
+        env: Any,
+        policy: Any,
+        cfg: _RolloutConfig,
+        emit: Callable[[EpisodeResult], None],
+        on_predict: Callable[[float], None] | None,
+    ) -> None:
+        import torch
+
+        spec = cfg.spec
+        self.env, self.policy, self.cfg, self.spec = env, policy, cfg, spec
+        self.emit, self.on_predict = emit, on_predict
+        self.num_envs = num_envs_of(env)
+        self.converter = policy.make_converter(
+            spec.cameras,
+            state_terms=list(spec.state_terms),
+            privileged_extras=list(spec.privileged_extras),
+            depth_noise_mm=cfg.depth_noise_mm,
+            depth_dropout=cfg.depth_dropout,
+        )
+        policy.set_converter(self.converter)
+        policy.reset(num_envs=self.num_envs)
+        self.control_hz = int(round(getattr(env.unwrapped, "control_freq", 20) or 20))
+        self.jobs: list[EvalJob | None] = [None] * self.num_envs
+        self.rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        self.frames: list[list[np.ndarray]] = [[] for _ in range(self.num_envs)]
+        # One diffusion-noise generator per process; with a single env it is re-seeded per
+        # episode, so an episode's rollout does not depend on which worker ran it.
+        self.generator = torch.Generator(device=policy.device)
+
+    def _frame(self, obs: Any, i: int) -> np.ndarray:
+        c = self.converter
+        return _video_frame(obs, i, self.spec.cameras, c.pointmap_scale, c.max_depth_m)
+
+    def on_start(self, obs: Any, reset_ids: list[int], started: dict[int, Slot]) -> None:
+        for i, slot in started.items():
+            self.jobs[i] = slot.job
+            self.rngs[i] = np.random.default_rng([slot.job.seed, _DEPTH_STREAM])
+            self.frames[i] = []
+        if started:
+            first = next(iter(started.values())).job
+            self.generator.manual_seed(int(first.seed) * 2 + _NOISE_STREAM)
+        self.policy.reset(env_ids=reset_ids)
+
+    def act(self, obs: Any, active: list[int]) -> np.ndarray:
+        for i in active:
+            if self.jobs[i].video:  # type: ignore[union-attr]
+                self.frames[i].append(self._frame(obs, i))
+        predicting = bool([i for i in self.policy.needs_prediction() if i in active])
+        t = time.perf_counter()
+        actions = self.policy.act(obs, generator=self.generator, rngs=self.rngs, active=active)
+        if predicting and self.on_predict is not None:
+            self.on_predict(time.perf_counter() - t)
+        if self.spec.zero_head_actions:
+            actions[:, list(self.spec.head_action_dims)] = 0.0
+        return actions
+
+    def on_step(
+        self, actions: np.ndarray, obs: Any, info: Any, success: np.ndarray, active: list[int]
+    ) -> None:
+        pass
+
+    def on_continue(self, obs: Any, still: list[int]) -> None:
+        pass
+
+    def on_end(self, i: int, slot: Slot, obs: Any) -> None:
+        job = slot.job
+        ok = slot.first_success is not None
+        video = None
+        if job.video and self.cfg.video_dir:
+            self.frames[i].append(self._frame(obs, i))
+            tag = "success" if ok else "failure"
+            path = Path(self.cfg.video_dir) / (
+                f"{self.spec.task}_run{job.run}_ep{job.index:03d}_seed{job.seed}_{tag}.mp4"
+            )
+            _write_video(self.frames[i], path, self.control_hz)
+            video = str(path)
+        self.frames[i] = []
+        # The report counts steps to success: the first successful step, 1-based.
+        first = slot.first_success + 1 if ok else None
+        self.emit(
+            EpisodeResult(job.run, job.index, job.seed, ok, slot.steps, first, video, slot.origin)
+        )
+
+
 def run_policy_rollouts(
     env: Any,
     policy: Any,
@@ -167,145 +259,26 @@ def run_policy_rollouts(
     on_predict: Callable[[float], None] | None = None,
 ) -> int:
     """Roll `policy` (a RunnablePolicy) out on every env of a (batched) env until `next_job`
-    returns None and all running episodes are done; returns the env steps taken.
+    returns None and all running episodes are done (`rollout.run_episodes`); returns the env
+    steps taken.
 
     Built-in tasks end an episode at its first success and reset that env alone. MS-HAB tasks
     (`spec.full_resets`) run synchronized `max_steps` episodes and reset the whole batch, as
     MS-HAB's own evaluation does (its envs restore articulation state only on full resets); an
     episode succeeds when its success flag was set at some step (MS-HAB's success_once) and
     records the first such step."""
-    import torch
-
     from geohat_data.sim.collector import make_planner
-    from geohat_data.sim.runtime import batch_flags, num_envs_of, reset_envs
 
-    spec = cfg.spec
-    num_envs = num_envs_of(env)
-    full = spec.full_resets
-    planner = make_planner(spec)
-    converter = policy.make_converter(
-        spec.cameras,
-        state_terms=list(spec.state_terms),
-        privileged_extras=list(spec.privileged_extras),
-        depth_noise_mm=cfg.depth_noise_mm,
-        depth_dropout=cfg.depth_dropout,
+    return run_episodes(
+        env,
+        _EvalHooks(env, policy, cfg, emit, on_predict),
+        next_job,
+        lambda job: int(job.seed),
+        max_steps=cfg.max_steps,
+        stop_at_success=not cfg.spec.full_resets,
+        full_resets=cfg.spec.full_resets,
+        planner=make_planner(cfg.spec),
     )
-    policy.set_converter(converter)
-    policy.reset(num_envs=num_envs)
-    control_hz = int(round(getattr(env.unwrapped, "control_freq", 20) or 20))
-    head = list(spec.head_action_dims)
-
-    jobs: list[EvalJob | None] = [next_job() for _ in range(num_envs)]
-    if all(j is None for j in jobs):
-        return 0
-    rngs: list[np.random.Generator | None] = [None] * num_envs
-    frames: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
-    first_success: list[int | None] = [None] * num_envs
-    origin: list[dict[str, Any] | None] = [None] * num_envs
-    # One diffusion-noise generator per process; with a single env it is re-seeded per
-    # episode, so an episode's rollout does not depend on which worker ran it.
-    generator = torch.Generator(device=policy.device)
-
-    def seeds_of(ids: list[int]) -> list[int | None]:
-        return [jobs[i].seed if jobs[i] is not None else None for i in ids]  # type: ignore[union-attr]
-
-    def reset(env_ids: list[int] | None) -> Any:
-        """Reset `env_ids` (None: all) and start the episodes of those with a job."""
-        ids = list(range(num_envs)) if env_ids is None else env_ids
-        seeds = seeds_of(ids)
-        options = planner.reset_options(env, seeds, env_ids) if planner is not None else None
-        obs = reset_envs(env, seeds, env_ids, options)
-        started = [i for i in ids if jobs[i] is not None]
-        for i in started:
-            job = jobs[i]
-            assert job is not None
-            rngs[i] = np.random.default_rng([job.seed, _DEPTH_STREAM])
-            frames[i] = []
-            first_success[i] = None
-            origin[i] = planner.episode_meta(env, i) if planner is not None else None
-        if started:
-            generator.manual_seed(int(jobs[started[0]].seed) * 2 + _NOISE_STREAM)  # type: ignore[union-attr]
-        policy.reset(env_ids=ids)
-        return obs
-
-    obs = reset(None)
-    active = [i for i in range(num_envs) if jobs[i] is not None]
-    steps = np.zeros(num_envs, dtype=np.int64)
-    total = 0
-    scale, max_depth = converter.pointmap_scale, converter.max_depth_m
-    while active:
-        for i in active:
-            if jobs[i].video:  # type: ignore[union-attr]
-                frames[i].append(_video_frame(obs, i, spec.cameras, scale, max_depth))
-        predicting = bool([i for i in policy.needs_prediction() if i in active])
-        t = time.perf_counter()
-        actions = policy.act(obs, generator=generator, rngs=rngs, active=active)
-        if predicting and on_predict is not None:
-            on_predict(time.perf_counter() - t)
-        if spec.zero_head_actions:
-            actions[:, head] = 0.0
-        obs, _, _, _, info = env.step(torch.from_numpy(actions) if num_envs > 1 else actions[0])
-        success = batch_flags(info["success"], num_envs)
-        steps[active] += 1
-        total += len(active)
-        for i in active:
-            if success[i] and first_success[i] is None:
-                first_success[i] = int(steps[i])
-        done = [
-            i
-            for i in active
-            if steps[i] >= cfg.max_steps or (not full and first_success[i] is not None)
-        ]
-        for i in done:
-            job = jobs[i]
-            assert job is not None
-            ok = first_success[i] is not None
-            video = None
-            if job.video and cfg.video_dir:
-                frames[i].append(_video_frame(obs, i, spec.cameras, scale, max_depth))
-                tag = "success" if ok else "failure"
-                path = Path(cfg.video_dir) / (
-                    f"{spec.task}_run{job.run}_ep{job.index:03d}_seed{job.seed}_{tag}.mp4"
-                )
-                _write_video(frames[i], path, control_hz)
-                video = str(path)
-            emit(
-                EpisodeResult(
-                    job.run,
-                    job.index,
-                    job.seed,
-                    ok,
-                    int(steps[i]),
-                    first_success[i],
-                    video,
-                    origin[i],
-                )
-            )
-        still = [i for i in active if i not in done]
-        for i in done:
-            jobs[i] = None
-            steps[i] = 0
-            frames[i] = []
-        if not done:
-            continue
-        if full:
-            if still:  # cannot happen: same start, same length
-                raise RuntimeError(f"envs {still} still running at a full reset")
-            jobs = [next_job() for _ in range(num_envs)]
-            if all(j is None for j in jobs):
-                break
-            obs = reset(None)
-            active = [i for i in range(num_envs) if jobs[i] is not None]
-            continue
-        fresh = []
-        for i in done:
-            jobs[i] = next_job()
-            if jobs[i] is not None:
-                fresh.append(i)
-        if fresh:
-            obs = reset(fresh)
-        active = still + fresh
-    return total
 
 
 def _worker_main(cfg: _RolloutConfig, jobs: Any, results: Any) -> None:
