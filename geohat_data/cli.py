@@ -6,7 +6,6 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
 
 import click
 
@@ -147,74 +146,54 @@ def convert(
     episode), ROS1 .bag files, ROS2 bag folders, .db3 or .mcap files. Bags are aligned on the
     embodiment's control grid by the topic map (`inspect-bag` lists a bag's topics)."""
     from geohat_data.config import ConfigError
-    from geohat_data.sources.maniskill_h5 import H5ConvertError, convert_h5
+    from geohat_data.sources.bags import BagConvertError
+    from geohat_data.sources.recordings import convert_recordings
     from geohat_data.store.lock import StoreLockedError
     from geohat_data.store.reader import StoreError
 
-    bag_inputs = [p for p in inputs if p.suffix != ".h5"]
-    if bag_inputs:
-        h5_only = {
-            "--camera": camera_map,
-            "--keep-failed": keep_failed,
-            "--no-truncate": no_truncate,
-            "--privileged-extra": privileged_extras,
-            "--zero-head-actions": zero_head_actions,
-            "--no-clip-actions": no_clip_actions,
-        }
-        given = [flag for flag, value in h5_only.items() if value]
-        if len(bag_inputs) != len(inputs):
-            _fail("convert .h5 recordings and ROS bags in separate calls (different embodiments)")
-        for path in bag_inputs:
-            if path.is_file() and path.suffix not in (".bag", ".db3", ".mcap"):
-                _fail(f"{path}: not a recording (.h5, .bag, .db3, .mcap or a folder of bags)")
-        if given:
-            _fail(f"{', '.join(given)}: only for .h5 recordings, not ROS bags")
-        from geohat_data.sources.bags import BagConvertError, convert_bags
-
-        try:
-            report = convert_bags(
-                bag_inputs,
-                out,
-                config=config,
-                task=task,
-                workers=workers,
-                progress=not no_progress,
-                full_hash=full_hash,
-            )
-        except (BagConvertError, ConfigError, StoreError, StoreLockedError) as exc:
-            _fail(str(exc))
-        click.echo(report.summary())
-        sys.exit(1 if report.failed else 0)
-
-    overrides: dict = {}
+    h5_options: dict = {}
     if camera_map:
         try:
-            overrides["cameras"] = dict(item.split("=", 1) for item in camera_map)
+            h5_options["cameras"] = dict(item.split("=", 1) for item in camera_map)
         except ValueError:
             _fail(f"--camera expects RECORDED=NAME, got {camera_map}")
     if keep_failed:
-        overrides["keep_failed"] = True
+        h5_options["keep_failed"] = True
     if no_truncate:
-        overrides["truncate_at_success"] = False
+        h5_options["truncate_at_success"] = False
     if privileged_extras:
-        overrides["privileged_extras"] = list(privileged_extras)
+        h5_options["privileged_extras"] = list(privileged_extras)
     if zero_head_actions:
-        overrides["zero_head_actions"] = True
+        h5_options["zero_head_actions"] = True
     if no_clip_actions:
-        overrides["clip_actions"] = False
+        h5_options["clip_actions"] = False
+    try:
+        results = convert_recordings(
+            inputs,
+            out,
+            task=task,
+            config=config,
+            workers=workers,
+            full_hash=full_hash,
+            progress=not no_progress,
+            **h5_options,
+        )
+    except (BagConvertError, ConfigError, StoreError, StoreLockedError, ValueError) as exc:
+        _fail(str(exc))
     failed = 0
-    for path in inputs:
-        try:
-            report = convert_h5(
-                path, out, task=task, config=config, progress=not no_progress, **overrides
-            )
-        except (H5ConvertError, ConfigError, StoreError, StoreLockedError, ValueError) as exc:
-            click.echo(f"error: {exc}", err=True)
+    for result in results:
+        if result.error is not None:
+            click.echo(f"error: {result.error}", err=True)
             failed += 1
             continue
+        report = result.report
         click.echo(report.summary())
-        if report.converted == 0 and report.skipped_existing == 0:
-            click.echo(f"warning: {path}: no episode was converted (see the skips above)", err=True)
+        failed += int(getattr(report, "failed", 0) > 0)
+        if result.converted_nothing:
+            click.echo(
+                f"warning: {result.inputs[0]}: no episode was converted (see the skips above)",
+                err=True,
+            )
     sys.exit(1 if failed else 0)
 
 
@@ -405,35 +384,38 @@ def collect(
     counts the task plan's scenes, prints the plan and exits 0 when ready, 2 otherwise."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
-    from geohat_data.sim.collector import CollectionMismatchError, rollout_spec_for_task
+    from geohat_data.sim.collector import CollectionMismatchError, plan_collection
     from geohat_data.sim.collector import collect as run_collect
-    from geohat_data.sim.mshab_env import MSHABRequirementsError, require_mshab
-    from geohat_data.sim.runtime import plan_env_batching, plan_run
-    from geohat_data.sim.tasks import load_catalog
+    from geohat_data.sim.mshab_env import MSHABRequirementsError
+    from geohat_data.sim.runtime import plan_run
     from geohat_data.store.lock import StoreLockedError
     from geohat_data.store.reader import StoreError
 
     try:
-        catalog = load_catalog()
-        task_list = [
-            _task_for_run(t, split, expert_type, expert_checkpoint)
-            for t in catalog.expand(task_name)
-        ]
+        jobs = plan_collection(
+            task_name,
+            out=out,
+            split=split,
+            expert_type=expert_type,
+            expert_checkpoint=expert_checkpoint,
+            sim_backend=sim_backend,
+            asset_dir=asset_dir,
+            checkpoint_root=checkpoints,
+            workers=workers,
+            num_envs=num_envs,
+            check_requirements=not check,
+        )
+    except MSHABRequirementsError as exc:
+        _fail(str(exc))
     except (ConfigError, KeyError, ValueError) as exc:
         _fail(str(exc).strip("'\""))
-    pooled = len(task_list) > 1
-
-    def target_of(name: str) -> Path:
-        if out is None:
-            return Path("data") / f"{name}.zarr"
-        return out / f"{name}.zarr" if pooled else out
 
     if check:
         ready = True
-        for task in task_list:
+        for job in jobs:
             plan = plan_run(
-                task,
-                episodes=episodes or task.trajectories,
+                job.task,
+                episodes=episodes or job.task.trajectories,
                 workers=workers,
                 num_envs=num_envs,
                 sim_backend=sim_backend,
@@ -441,46 +423,22 @@ def collect(
                 checkpoint_root=checkpoints,
                 expert_checkpoint=expert_checkpoint,
                 allow_uneven_scenes=allow_uneven_scenes,
-                output=target_of(task.name),
+                output=job.out,
             )
             click.echo(plan.format())
             ready = ready and plan.ok
         sys.exit(0 if ready else 2)
 
-    for task in task_list:
-        if task.kind == "mshab":
-            try:
-                require_mshab(
-                    task,
-                    asset_dir=asset_dir,
-                    checkpoint_root=checkpoints,
-                    sim_backend=sim_backend,
-                    expert_checkpoint=expert_checkpoint,
-                )
-            except MSHABRequirementsError as exc:
-                _fail(str(exc))
     failed = 0
-    for task in task_list:
-        spec = rollout_spec_for_task(
-            task,
-            asset_dir=asset_dir,
-            checkpoint_root=checkpoints,
-            expert_checkpoint=expert_checkpoint,
-            sim_backend=sim_backend,
-        )
-        try:
-            plan_env_batching(spec, None, workers, num_envs)
-        except ValueError as exc:
-            _fail(str(exc))
-        target = target_of(task.name)
+    for job in jobs:
         try:
             report = run_collect(
-                spec,
-                target,
-                episodes=episodes or task.trajectories,
+                job.spec,
+                job.out,
+                episodes=episodes or job.task.trajectories,
                 workers=workers,
                 num_envs=num_envs,
-                seed_start=task.seed if seed_start is None else seed_start,
+                seed_start=job.task.seed if seed_start is None else seed_start,
                 shard=shard,
                 num_shards=num_shards,
                 max_attempts=max_attempts,
@@ -489,7 +447,7 @@ def collect(
             )
         except KeyboardInterrupt:
             click.echo(
-                f"\ninterrupted: {target} holds only whole episodes; rerun to resume", err=True
+                f"\ninterrupted: {job.out} holds only whole episodes; rerun to resume", err=True
             )
             sys.exit(130)
         except (
@@ -499,30 +457,13 @@ def collect(
             ValueError,
             RuntimeError,
         ) as exc:
-            click.echo(f"error: {task.name}: {exc}", err=True)
+            click.echo(f"error: {job.task.name}: {exc}", err=True)
             failed += 1
             continue
         for warning in report.warnings:
-            click.echo(f"warning: {task.name}: {warning}", err=True)
+            click.echo(f"warning: {job.task.name}: {warning}", err=True)
         click.echo(report.summary())
     sys.exit(1 if failed else 0)
-
-
-def _task_for_run(
-    task: Any, split: str | None, expert_type: str | None, expert_checkpoint: Path | None
-) -> Any:
-    """`task` with the run's --split and --expert-type applied (ValueError for a bad mix)."""
-    task = task.with_split(split)
-    if expert_type is not None:
-        if expert_checkpoint is None:
-            raise ValueError("--expert-type names the type of --expert-checkpoint: pass both")
-        expert: dict[str, Any] = {"type": expert_type, "checkpoint": str(expert_checkpoint)}
-        if expert_type.startswith("mshab_"):
-            from geohat_data.sim.mshab_env import checkpoint_files
-
-            expert["config"] = str(checkpoint_files(expert_checkpoint)[1])
-        task = task.replace(expert=expert)
-    return task
 
 
 @main.command("train-expert")

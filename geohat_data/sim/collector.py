@@ -797,3 +797,87 @@ def _collect_with_workers(
             tasks.put(None)
         stop_workers(procs)
     return expert_desc
+
+
+# ------------------------------------------------------------------------- planning a run
+@dataclass
+class CollectJob:
+    """One store of a collection run: the task (with the run's split / expert applied), what the
+    workers run, and where it is written."""
+
+    task: Any
+    spec: RolloutSpec
+    out: Path
+
+
+def plan_collection(
+    task_name: str,
+    *,
+    out: str | Path | None = None,
+    split: str | None = None,
+    expert_type: str | None = None,
+    expert_checkpoint: str | Path | None = None,
+    sim_backend: str | None = None,
+    asset_dir: str | Path | None = None,
+    checkpoint_root: str | Path | None = None,
+    workers: int | None = None,
+    num_envs: int | None = None,
+    check_requirements: bool = True,
+) -> list[CollectJob]:
+    """The stores a `collect` of a task or pool writes (one per task; default
+    data/<task>.zarr, a pool's into the folder `out`), each checked before anything is made:
+    MS-HAB requirements (MSHABRequirementsError, unless `check_requirements` is False, as for
+    `--check`, which reports them itself) and the env batching (ValueError).
+    ConfigError for an unknown task or a bad --split / --expert-type."""
+    from geohat_data.sim.tasks import load_catalog
+
+    tasks = [
+        with_run_expert(t.with_split(split), expert_type, expert_checkpoint)
+        for t in load_catalog().expand(task_name)
+    ]
+    pooled = len(tasks) > 1
+    jobs = []
+    for task in tasks:
+        if out is None:
+            target = Path("data") / f"{task.name}.zarr"
+        else:
+            target = Path(out) / f"{task.name}.zarr" if pooled else Path(out)
+        spec = rollout_spec_for_task(
+            task,
+            asset_dir=asset_dir,
+            checkpoint_root=checkpoint_root,
+            expert_checkpoint=expert_checkpoint,
+            sim_backend=sim_backend,
+        )
+        jobs.append(CollectJob(task, spec, target))
+    if check_requirements:
+        for job in jobs:
+            if job.task.kind == "mshab":
+                from geohat_data.sim.mshab_env import require_mshab
+
+                require_mshab(
+                    job.task,
+                    asset_dir=asset_dir,
+                    checkpoint_root=checkpoint_root,
+                    sim_backend=sim_backend,
+                    expert_checkpoint=expert_checkpoint,
+                )
+            plan_env_batching(job.spec, None, workers, num_envs)
+    return jobs
+
+
+def with_run_expert(
+    task: Any, expert_type: str | None, expert_checkpoint: str | Path | None
+) -> Any:
+    """`task` with a run's --expert-type (its checkpoint: `expert_checkpoint`) in place of the
+    declared expert. ValueError when the type comes without a checkpoint."""
+    if expert_type is None:
+        return task
+    if expert_checkpoint is None:
+        raise ValueError("--expert-type names the type of --expert-checkpoint: pass both")
+    expert: dict[str, Any] = {"type": expert_type, "checkpoint": str(expert_checkpoint)}
+    if expert_type.startswith("mshab_"):
+        from geohat_data.sim.mshab_env import checkpoint_files
+
+        expert["config"] = str(checkpoint_files(expert_checkpoint)[1])
+    return task.replace(expert=expert)
