@@ -83,7 +83,7 @@ def bench_config(
 
     def encode_once() -> None:
         with torch.no_grad(), autocast:
-            policy._context(obs)
+            policy.decoder_context(obs)
 
     for cache in (True, False):  # warm-up: allocator, kernels, first-call costs
         run(cache)

@@ -84,11 +84,11 @@ def fit_samples_per_s(
     import lightning.pytorch as pl
 
     from geohat_data.training.module import GeoHATLitModule
-    from geohat_data.training.train import _RunMonitor
+    from geohat_data.training.train import RunMonitor
 
     torch.manual_seed(0)
     module = GeoHATLitModule(meta)
-    monitor = _RunMonitor.make(batch)
+    monitor = RunMonitor.make(batch)
     trainer = pl.Trainer(
         accelerator="cpu",
         devices=1,
@@ -117,7 +117,7 @@ def compute_bound_samples_per_s(meta: dict[str, Any], dm: Any, steps: int, batch
     torch.manual_seed(0)
     module = GeoHATLitModule(meta)
     policy = module.policy
-    opt = torch.optim.AdamW(module._trainable, lr=1e-4, weight_decay=1e-6)
+    opt = torch.optim.AdamW(module.trainable, lr=1e-4, weight_decay=1e-6)
     data = dm.train_set.get_batch(np.arange(batch) % len(dm.train_set))
 
     def step() -> None:
@@ -125,7 +125,7 @@ def compute_bound_samples_per_s(meta: dict[str, Any], dm: Any, steps: int, batch
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        module.ema.step(module._trainable)
+        module.ema.step(module.trainable)
 
     step()
     t = time.perf_counter()

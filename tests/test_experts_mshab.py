@@ -29,7 +29,7 @@ from geohat_data.sim.experts.mshab import (
     file_sha256,
     load_mshab_expert,
 )
-from geohat_data.sim.experts.obs import (
+from geohat_data.sim.experts.mshab_inputs import (
     FrameStack,
     MSHABObsError,
     depth_frames,

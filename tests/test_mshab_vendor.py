@@ -847,7 +847,7 @@ def test_stored_indices_rebuild_the_episode(
     stored actions replayed give the stored states."""
     from geohat_data.sim.collector import rollout_spec_for_task
     from geohat_data.sim.mshab_env import MSHABEpisodeKey, MSHABEpisodePlanner
-    from geohat_data.sim.observe import state_from_obs
+    from geohat_data.sim.recorder import state_from_obs
     from geohat_data.sim.runtime import make_env
     from geohat_data.sim.tasks import get_task
     from geohat_data.store.reader import open_store

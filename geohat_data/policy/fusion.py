@@ -82,7 +82,3 @@ def make_fusion(mode: str, dim: int) -> nn.Module:
         return SemanticOnly()
     raise ValueError(f"fusion mode must be one of {MODES}, got {mode!r}")
 
-
-def tokens_per_patch(mode: str) -> int:
-    """Visual tokens per image patch after fusion."""
-    return 2 if mode == "concatenation" else 1

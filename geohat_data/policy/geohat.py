@@ -258,7 +258,9 @@ class GeoHATPolicy(nn.Module):
         key_valid = key_valid.reshape(V, B, M).transpose(0, 1).reshape(B, V * M)
         return tokens, key_valid
 
-    def _context(self, obs: Mapping[str, Any]) -> DecoderContext:
+    def decoder_context(self, obs: Mapping[str, Any]) -> DecoderContext:
+        """The observation encoded once for the decoder (visual tokens, key validity, state
+        condition): what every denoising step of one prediction reuses."""
         tokens, key_valid = self.encode_observation(obs)
         state = torch.as_tensor(obs["state"]).to(tokens.device).float()
         if state.ndim != 2 or state.shape[1] != self.state_dim:
@@ -286,7 +288,7 @@ class GeoHATPolicy(nn.Module):
                 f"action_arm / action_base must be (B, {self.horizon}, {self.arm_dim}) / "
                 f"(B, {self.horizon}, {self.base_dim}), got {tuple(arm0.shape)} / {tuple(base0.shape)}"
             )
-        ctx = self._context(batch)
+        ctx = self.decoder_context(batch)
         device = ctx.state_emb.device
         arm0, base0 = arm0.to(device), base0.to(device)
         t = self.diffusion.sample_timesteps(B, device, generator)
@@ -323,14 +325,14 @@ class GeoHATPolicy(nn.Module):
         """DDIM sampling of normalized action chunks: {"action_arm": (B, H, arm), "action_base":
         (B, H, base)} in float32. Starts from N(0, I) drawn from `generator` (arm, then base).
         Dropout follows the module's mode: call eval() first for deterministic actions."""
-        ctx = self._context(obs)
+        ctx = self.decoder_context(obs)
         device = ctx.state_emb.device
         B = ctx.state_emb.shape[0]
         arm = _randn((B, self.horizon, self.arm_dim), generator, device)
         base = _randn((B, self.horizon, self.base_dim), generator, device)
         for i, t in enumerate(self.diffusion.inference_timesteps):
             if not cache and i > 0:
-                ctx = self._context(obs)
+                ctx = self.decoder_context(obs)
             steps = torch.full((B,), t, device=device, dtype=torch.long)
             pred_arm, pred_base = self.decoder.denoise(arm, base, steps, ctx)
             arm = self.diffusion.step(pred_arm, t, arm)

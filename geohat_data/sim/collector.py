@@ -39,7 +39,7 @@ import numpy as np
 from geohat_data.arrays import to_numpy
 from geohat_data.embodiment import Embodiment
 from geohat_data.robots import fetch
-from geohat_data.sim.observe import FrameRecorder
+from geohat_data.sim.recorder import FrameRecorder
 from geohat_data.sim.rollout import Slot, run_episodes
 from geohat_data.sim.runtime import (
     limit_worker_threads,
@@ -519,6 +519,75 @@ def _episode_key(meta: Mapping[str, Any]) -> tuple[int, ...] | None:
         return None
 
 
+class _Ledger:
+    """A store's collection record and this run's bookkeeping: attempts, failures, duplicates,
+    the seeds and episodes already tried (never repeated), episodes per scene. Seeded from the
+    store's `collection` attribute and committed episodes, so a resumed run goes on from them."""
+
+    RUN_KEYS = ("seed_start", "shard", "num_shards", "env_id")
+
+    def __init__(self, record: dict[str, Any], prior: Any, metas: list[dict[str, Any]]) -> None:
+        prior = prior or {}
+        self.record = record
+        self.failed: list[int] = list(prior.get("failed_seeds", []))
+        self.failed_keys: list[list[int]] = [list(k) for k in prior.get("failed_episodes", [])]
+        self.history = {k: int(prior.get(k, 0)) for k in ("attempts", "failures", "duplicates")}
+        self.start = dict(self.history)
+        self.done_seeds = {int(m["seed"]) for m in metas if "seed" in m} | set(self.failed)
+        self.seen_keys = {k for k in map(_episode_key, metas) if k is not None}
+        self.seen_keys |= {tuple(k) for k in self.failed_keys}
+        self.per_scene: dict[str, int] = {}
+        for m in metas:
+            self.count_scene((m.get("mshab") or {}).get("build_config_name"))
+
+    @staticmethod
+    def check_matches(prior: Any, record: dict[str, Any], out: Any) -> None:
+        """CollectionMismatchError when the store was collected with other seeds / shards."""
+        for key in _Ledger.RUN_KEYS:
+            if prior and prior.get(key) != record[key]:
+                raise CollectionMismatchError(
+                    f"{out}: was collected with {key}={prior.get(key)!r}, this run asks for "
+                    f"{record[key]!r}; rerun with the same value or write to a new store"
+                )
+
+    def count_scene(self, scene: str | None) -> None:
+        if scene is not None:
+            self.per_scene[scene] = self.per_scene.get(scene, 0) + 1
+
+    def account(self, result: RolloutResult, report: CollectReport, wanted: int) -> bool:
+        """Count a finished attempt; True when its episode is to be committed."""
+        report.attempts += 1
+        self.history["attempts"] += 1
+        report.env_steps += result.steps
+        if result.key is not None and result.key in self.seen_keys:
+            # Two single-env workers drew the same episode: keep the first only.
+            report.duplicates += 1
+            self.history["duplicates"] += 1
+            self.failed.append(result.seed)
+            return False
+        if result.key is not None:
+            self.seen_keys.add(result.key)
+        keep = result.success and report.accepted < wanted
+        if keep:
+            report.accepted += 1
+        elif not result.success:
+            report.failures += 1
+            self.history["failures"] += 1
+            self.failed.append(result.seed)
+            if result.key is not None:
+                self.failed_keys.append(list(result.key))
+        return keep
+
+    def snapshot(self) -> dict[str, Any]:
+        """The `collection` attribute's record as of now (a copy: the commit thread writes it)."""
+        return {
+            **self.record,
+            "failed_seeds": list(self.failed),
+            "failed_episodes": list(self.failed_keys),
+            **self.history,
+        }
+
+
 def collect(
     spec: RolloutSpec,
     out: str | Path,
@@ -545,19 +614,8 @@ def collect(
 
     if not 0 <= shard < num_shards:
         raise ValueError(f"--shard {shard} must be in 0..{num_shards - 1}")
-    batch = plan_env_batching(spec, None, workers, num_envs)
     report = CollectReport(path=str(out), wanted=episodes)
-    if spec.episode_planner and batch.in_process and batch.num_envs > 1:
-        from geohat_data.sim.mshab_env import fit_batch_to_scenes
-
-        n, warning = fit_batch_to_scenes(
-            spec, batch.num_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
-        )
-        batch = type(batch)(batch.backend, 0, n)
-        if warning:
-            report.warnings.append(warning)
-    report.layout = batch.describe()
-    embodiment = spec_embodiment(spec)
+    batch = _batch_for(spec, workers, num_envs, allow_uneven_scenes, report)
     camera_sizes = {name: {"height": 128, "width": 128} for name in spec.cameras.values()}
     record = {
         "task": spec.task,
@@ -570,34 +628,13 @@ def collect(
     }
     t_start = time.perf_counter()
     with EpisodeWriter(
-        out, embodiment=embodiment, cameras=camera_sizes, task=spec.task, source="sim"
+        out, embodiment=spec_embodiment(spec), cameras=camera_sizes, task=spec.task, source="sim"
     ) as writer:
         prior = writer.attrs.get("collection")
-        if prior:
-            for key in ("seed_start", "shard", "num_shards", "env_id"):
-                if prior.get(key) != record[key]:
-                    raise CollectionMismatchError(
-                        f"{out}: was collected with {key}={prior.get(key)!r}, this run asks for "
-                        f"{record[key]!r}; rerun with the same value or write to a new store"
-                    )
-        failed: list[int] = list((prior or {}).get("failed_seeds", []))
-        failed_keys: list[list[int]] = [list(k) for k in (prior or {}).get("failed_episodes", [])]
-        history = {
-            "attempts": int((prior or {}).get("attempts", 0)),
-            "failures": int((prior or {}).get("failures", 0)),
-            "duplicates": int((prior or {}).get("duplicates", 0)),
-        }
-        metas = writer.episode_meta()
-        done = {int(m["seed"]) for m in metas if "seed" in m} | set(failed)
-        seen_keys = {k for k in map(_episode_key, metas) if k is not None}
-        seen_keys |= {tuple(k) for k in failed_keys}
-        per_scene: dict[str, int] = {}
-        for m in metas:
-            scene = (m.get("mshab") or {}).get("build_config_name")
-            if scene is not None:
-                per_scene[scene] = per_scene.get(scene, 0) + 1
-        seeds = _seed_iter(seed_start, shard, num_shards, done)
-        report.committed = writer.num_episodes
+        _Ledger.check_matches(prior, record, out)
+        ledger = _Ledger(record, prior, writer.episode_meta())
+        seeds = _seed_iter(seed_start, shard, num_shards, ledger.done_seeds)
+        report.committed = report.accepted = writer.num_episodes
         bar = tqdm(
             total=episodes,
             initial=min(report.committed, episodes),
@@ -610,40 +647,13 @@ def collect(
         def account(result: RolloutResult) -> None:
             """Bookkeeping in the rollout thread, so seed scheduling sees it at once; the
             episode itself is written by the commit thread."""
-            report.attempts += 1
-            history["attempts"] += 1
-            report.env_steps += result.steps
-            if result.key is not None and result.key in seen_keys:
-                # Two single-env workers drew the same episode: keep the first only.
-                report.duplicates += 1
-                history["duplicates"] += 1
-                failed.append(result.seed)
-                committer.put((None, {**record, "failed_seeds": list(failed), **history}))
-                return
-            if result.key is not None:
-                seen_keys.add(result.key)
-            keep = result.success and report.accepted < episodes
-            if keep:
-                report.accepted += 1
-            elif not result.success:
-                report.failures += 1
-                history["failures"] += 1
-                failed.append(result.seed)
-                if result.key is not None:
-                    failed_keys.append(list(result.key))
-            progress_record = {
-                **record,
-                "failed_seeds": list(failed),
-                "failed_episodes": list(failed_keys),
-                **history,
-            }
-            committer.put((result if keep else None, progress_record))
+            keep = ledger.account(result, report, episodes)
+            committer.put((result if keep else None, ledger.snapshot()))
 
         def commit(job: tuple[RolloutResult | None, dict[str, Any]]) -> None:
-            result, progress_record = job
+            result, snapshot = job
             if result is not None:
-                ep = result.episode
-                ep.meta.update(
+                result.episode.meta.update(
                     {
                         "source": "sim",
                         "task": spec.task,
@@ -654,28 +664,27 @@ def collect(
                         "num_shards": num_shards,
                     }
                 )
-                writer.append(ep)
+                writer.append(result.episode)
                 report.committed += 1
                 report.added += 1
-                if result.scene is not None:
-                    per_scene[result.scene] = per_scene.get(result.scene, 0) + 1
+                ledger.count_scene(result.scene)
                 bar.update(1)
+            scenes = {"episodes_per_scene": dict(ledger.per_scene)} if ledger.per_scene else {}
             writer.set_attr(
                 "collection",
                 {
-                    **progress_record,
+                    **snapshot,
                     "expert_description": report.expert,
                     "layout": report.layout,
-                    **({"episodes_per_scene": dict(per_scene)} if per_scene else {}),
+                    **scenes,
                 },
             )
-            elapsed = time.perf_counter() - t_start
-            attempts = progress_record["attempts"] - history_start
-            failures = progress_record["failures"] - failures_start
+            attempts = snapshot["attempts"] - ledger.start["attempts"]
+            failures = snapshot["failures"] - ledger.start["failures"]
             bar.set_postfix(
                 attempts=attempts,
                 success=f"{100 * (attempts - failures) / max(attempts, 1):.0f}%",
-                steps_s=f"{report.env_steps / max(elapsed, 1e-9):.1f}",
+                steps_s=f"{report.env_steps / max(time.perf_counter() - t_start, 1e-9):.1f}",
             )
 
         def want_more() -> bool:
@@ -683,9 +692,7 @@ def collect(
                 max_attempts is None or report.attempts < max_attempts
             )
 
-        history_start, failures_start = history["attempts"], history["failures"]
-        report.accepted = report.committed
-        exclude = [list(k) for k in seen_keys]
+        exclude = [list(k) for k in ledger.seen_keys]
         # Compression and the zarr writes of one episode overlap the rollouts of the next.
         committer = _CommitThread(commit)
         try:
@@ -707,8 +714,30 @@ def collect(
             finally:
                 bar.close()
             report.wall_s = time.perf_counter() - t_start
-            report.episodes_per_scene = dict(per_scene)
+            report.episodes_per_scene = dict(ledger.per_scene)
     return report
+
+
+def _batch_for(
+    spec: RolloutSpec,
+    workers: int | None,
+    num_envs: int | None,
+    allow_uneven_scenes: bool,
+    report: CollectReport,
+) -> Any:
+    """The run's BatchPlan; MS-HAB batches fitted to the task plan's scenes."""
+    batch = plan_env_batching(spec, None, workers, num_envs)
+    if spec.episode_planner and batch.in_process and batch.num_envs > 1:
+        from geohat_data.sim.mshab_env import fit_batch_to_scenes
+
+        n, warning = fit_batch_to_scenes(
+            spec, batch.num_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
+        )
+        batch = type(batch)(batch.backend, 0, n)
+        if warning:
+            report.warnings.append(warning)
+    report.layout = batch.describe()
+    return batch
 
 
 def _collect_in_process(

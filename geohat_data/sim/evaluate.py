@@ -433,7 +433,6 @@ def evaluate(
     from tqdm.auto import tqdm
 
     from geohat_data.sim.collector import rollout_spec_for_task
-    from geohat_data.sim.runtime import plan_env_batching
     from geohat_data.sim.tasks import get_task
     from geohat_data.training.checkpoint import load_policy
 
@@ -449,6 +448,7 @@ def evaluate(
     if spec_task.kind == "mshab":
         from geohat_data.sim.mshab_env import require_mshab
 
+        # Evaluation loads no expert: only the scene's requirements.
         require_mshab(
             spec_task,
             asset_dir=asset_dir,
@@ -461,27 +461,19 @@ def evaluate(
     policy_info = policy.describe()
 
     seeds = eval_seeds(runs, episodes, seed_offset)
-    trained = policy.training_seeds()
-    seen = set().union(*trained.values()) if trained else set()
     if not allow_seen_seeds:
-        overlap = sorted(seen & {s for run in seeds for s in run})
-        if overlap:
-            raise ValueError(
-                f"evaluation seeds {overlap[:5]}{'...' if len(overlap) > 5 else ''} were used for "
-                f"training episodes of {checkpoint}; choose another seed_offset"
-            )
+        _refuse_seen_seeds(policy, seeds, checkpoint)
 
     spec = rollout_spec_for_task(
         spec_task, asset_dir=asset_dir, checkpoint_root=checkpoint_root, sim_backend=sim_backend
     )
-    steps_limit = int(max_steps) if max_steps is not None else spec_task.max_steps
     vdir = None
     if save_videos:
         vdir = Path(video_dir) if video_dir else Path(checkpoint).resolve().parent / "eval_videos"
     cfg = _RolloutConfig(
         checkpoint=str(checkpoint),
         spec=spec,
-        max_steps=steps_limit,
+        max_steps=int(max_steps) if max_steps is not None else spec_task.max_steps,
         depth_noise_mm=float(depth_noise_mm),
         depth_dropout=float(depth_dropout),
         video_dir=str(vdir) if vdir else None,
@@ -493,17 +485,8 @@ def evaluate(
         for k, s in enumerate(run)
     ]
 
-    batch = plan_env_batching(spec_task, backend, workers, num_envs)
-    workers = min(batch.workers, len(todo))
-    n_envs = batch.num_envs
-    if spec.episode_planner and batch.in_process and n_envs > 1:
-        from geohat_data.sim.mshab_env import fit_batch_to_scenes
-
-        n_envs, warning = fit_batch_to_scenes(
-            spec, n_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
-        )
-        if warning:
-            warnings.warn(warning, stacklevel=2)
+    workers, n_envs = _layout(spec_task, spec, backend, workers, num_envs, allow_uneven_scenes)
+    workers = min(workers, len(todo))
     results: list[EpisodeResult] = []
     predict_s: list[float] = []
     bar = tqdm(
@@ -540,9 +523,9 @@ def evaluate(
         episodes=episodes,
         runs=runs,
         seed_offset=int(seed_offset),
-        max_steps=steps_limit,
-        depth_noise_mm=float(depth_noise_mm),
-        depth_dropout=float(depth_dropout),
+        max_steps=cfg.max_steps,
+        depth_noise_mm=cfg.depth_noise_mm,
+        depth_dropout=cfg.depth_dropout,
         per_run=per_run,
         mean=float(np.mean(per_run)),
         std=float(np.std(per_run)),
@@ -557,6 +540,43 @@ def evaluate(
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(json_out).write_text(json.dumps(report.to_dict(), indent=2))
     return report
+
+
+def _refuse_seen_seeds(policy: Any, seeds: list[list[int]], checkpoint: Any) -> None:
+    """ValueError when an evaluation seed was a training episode's seed."""
+    trained = policy.training_seeds()
+    seen = set().union(*trained.values()) if trained else set()
+    overlap = sorted(seen & {s for run in seeds for s in run})
+    if overlap:
+        raise ValueError(
+            f"evaluation seeds {overlap[:5]}{'...' if len(overlap) > 5 else ''} were used for "
+            f"training episodes of {checkpoint}; choose another seed_offset"
+        )
+
+
+def _layout(
+    task: Any,
+    spec: Any,
+    backend: str,
+    workers: int | None,
+    num_envs: int | None,
+    allow_uneven_scenes: bool,
+) -> tuple[int, int]:
+    """(workers, envs per batch) as `runtime.plan_env_batching` lays them out, MS-HAB batches
+    fitted to the task plan's scenes (an uneven allowed one warns)."""
+    from geohat_data.sim.runtime import plan_env_batching
+
+    batch = plan_env_batching(task, backend, workers, num_envs)
+    n_envs = batch.num_envs
+    if spec.episode_planner and batch.in_process and n_envs > 1:
+        from geohat_data.sim.mshab_env import fit_batch_to_scenes
+
+        n_envs, warning = fit_batch_to_scenes(
+            spec, n_envs, requested=num_envs is not None, allow_uneven=allow_uneven_scenes
+        )
+        if warning:
+            warnings.warn(warning, stacklevel=3)
+    return batch.workers, n_envs
 
 
 def check_evaluation(

@@ -26,7 +26,7 @@ What MS-HAB's generator (`mshab/utils/gen/gen_data.py`) builds, through `mshab/e
     venv = ManiSkillVectorEnv(env, max_episode_steps=200, ignore_terminations=True)
 
 Here the collector drives the raw env (what RecordEpisode sees) and the MS-HAB expert does the
-depth frame stacks and the 42-dim state itself (`experts/obs.py`, equal to MS-HAB's two
+depth frame stacks and the 42-dim state itself (`experts/mshab_inputs.py`, equal to MS-HAB's two
 observation wrappers); the head zeroing of FetchActionWrapper is the task's `zero_head_actions`.
 
 Two things differ on purpose, both because of how MS-HAB assigns scenes (`SequentialTaskEnv.
@@ -397,8 +397,8 @@ def require_mshab(
 # ----------------------------------------------------------------------------------- envs
 # MS-HAB's wrapper stack in make_env (mshab/envs/make.py; video-only wrappers left out), and where
 # each step happens here: RecordEpisode's place (the raw env) is where the collector records
-# (observe.FrameRecorder); FetchDepthObservationWrapper (42-dim state) and FrameStack (3 depth
-# frames per camera) are experts/obs.py, fed by the MS-HAB expert itself; FetchActionWrapper's
+# (recorder.FrameRecorder); FetchDepthObservationWrapper (42-dim state) and FrameStack (3 depth
+# frames per camera) are experts/mshab_inputs.py, fed by the MS-HAB expert itself; FetchActionWrapper's
 # head zeroing is the task's zero_head_actions (collector.executed_actions); ManiSkillVectorEnv
 # with ignore_terminations is the collector's full max_steps episodes with full resets.
 MSHAB_WRAPPER_ORDER = (

@@ -3,7 +3,7 @@
 A `ObservationConverter` takes one (batched) raw ManiSkill / MS-HAB observation dict
 (`agent/qpos`, `extra/...`, `sensor_data/<uid>/{rgb,depth}`, `sensor_param/<uid>/intrinsic_cv`)
 and returns the dataset's sample layout with a leading batch axis (see `geohat_data.dataset`):
-the state goes through `observe.state_from_obs` (what the collector records), depth through
+the state goes through `recorder.state_from_obs` (what the collector records), depth through
 `geometry.pointmap_from_depth` on the full frame (what the recorder stores), then the centre crop
 (`crops.center_crop`, the placement GeoHATDataset uses for validation) and the stored state
 normalizer (`normalize.Normalizer`, the dataset's). The paper's test-time depth
@@ -23,7 +23,7 @@ from geohat_data.arrays import to_numpy
 from geohat_data.crops import CROP_SIZE, center_crop
 from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, perturb_depth, pointmap_from_depth
 from geohat_data.normalize import Normalizer
-from geohat_data.sim.observe import state_from_obs
+from geohat_data.sim.recorder import state_from_obs
 
 
 def quantize_pointmap(pointmap: np.ndarray, scale: float) -> np.ndarray:

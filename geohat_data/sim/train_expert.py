@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from geohat_data.arrays import to_numpy
+
 # Registering the built-in GeoHAT scenes (ManiSkill's own envs register on `mani_skill.envs`).
 DEFAULT_SETUP_MODULES: tuple[str, ...] = ("mani_skill.envs", "geohat_data.sim.envs")
 DEFAULT_CONTROL_MODE = "pd_joint_delta_pos"
@@ -116,9 +118,7 @@ class EvalResult:
 
 
 def _first_bool(x: Any) -> bool:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return bool(np.asarray(x).reshape(-1)[0])
+    return bool(to_numpy(x).reshape(-1)[0])
 
 
 def _as_expert(model_or_expert: Any) -> Any:
@@ -326,7 +326,7 @@ def train_expert(
     """
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    from geohat_data.sim.experts.sb3 import ALGOS, algo_class, file_sha256
+    from geohat_data.sim.experts.sb3 import ALGOS, algo_class
 
     t_start = time.perf_counter()
     arguments = {
@@ -407,39 +407,80 @@ def train_expert(
         seed=eval_seed,
         setup_modules=setup_modules,
     )
-    effective = {
-        k: _jsonable(getattr(model, k))
-        for k in (
-            "learning_rate",
-            "gamma",
-            "batch_size",
-            "n_steps",
-            "n_epochs",
-            "gae_lambda",
-            "ent_coef",
-            "vf_coef",
-            "max_grad_norm",
-            "buffer_size",
-            "learning_starts",
-            "tau",
-            "train_freq",
-            "gradient_steps",
-        )
-        if hasattr(model, k)
-    }
-    meta = {
+    meta = _sidecar(
+        model,
+        algo=algo,
+        env_id=env_id,
+        env_kwargs=env_kwargs,
+        used_kwargs=used_kwargs,
+        arguments=arguments,
+        hyper=hyper,
+        policy_kwargs=policy_kwargs,
+        shape=(obs_dim, action_dim),
+        training=(total_steps, n_envs, use_subproc, seed, train_s, episodes_done, recent),
+        result=result,
+        zip_path=zip_path,
+    )
+    meta["total_wall_s"] = round(time.perf_counter() - t_start, 3)
+    tmp = json_path.with_name(json_path.name + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2) + "\n")
+    tmp.replace(json_path)
+    return zip_path
+
+
+_HYPERPARAMETERS = (
+    "learning_rate",
+    "gamma",
+    "batch_size",
+    "n_steps",
+    "n_epochs",
+    "gae_lambda",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "buffer_size",
+    "learning_starts",
+    "tau",
+    "train_freq",
+    "gradient_steps",
+)
+
+
+def _sidecar(
+    model: Any,
+    *,
+    algo: str,
+    env_id: str,
+    env_kwargs: Mapping[str, Any] | None,
+    used_kwargs: Mapping[str, Any],
+    arguments: dict[str, Any],
+    hyper: dict[str, Any],
+    policy_kwargs: Mapping[str, Any] | None,
+    shape: tuple[int, int],
+    training: tuple[int, int, bool, int, float, int, list[Any]],
+    result: Any,
+    zip_path: Path,
+) -> dict[str, Any]:
+    """The `<out>.json` beside a trained model: the exact command and arguments, effective
+    hyperparameters, training figures, the evaluation and the file's digest."""
+    from geohat_data.sim.experts.sb3 import file_sha256
+
+    total_steps, n_envs, use_subproc, seed, train_s, episodes_done, recent = training
+    return {
         "format": METADATA_FORMAT,
         "algo": algo,
         "env_id": env_id,
         "env_kwargs": _jsonable(dict(env_kwargs or {})),
         "env_kwargs_used": _jsonable(used_kwargs),
         "obs_mode": "state",
-        "obs_dim": obs_dim,
-        "action_dim": action_dim,
+        "obs_dim": shape[0],
+        "action_dim": shape[1],
         "command": shlex.join(sys.argv),
         "cwd": os.getcwd(),
         "arguments": _jsonable(arguments),
-        "hyperparameters": effective,
+        "hyperparameters": {
+            k: _jsonable(getattr(model, k)) for k in _HYPERPARAMETERS if hasattr(model, k)
+        },
         "algo_kwargs_used": _jsonable(hyper),
         "policy_kwargs": _jsonable(dict(policy_kwargs or {})),
         "total_steps": total_steps,
@@ -448,7 +489,7 @@ def train_expert(
         "vec_env": "subproc" if use_subproc else "dummy",
         "seed": seed,
         "train_wall_s": round(train_s, 3),
-        "total_wall_s": None,  # set below, after the evaluation
+        "total_wall_s": None,  # set by the caller, after the evaluation
         "steps_per_s": round(model.num_timesteps / train_s, 1) if train_s > 0 else None,
         "train_recent_episodes": episodes_done,  # SB3 keeps the last 100
         "train_recent_ep_return": float(np.mean([e["r"] for e in recent])) if recent else None,
@@ -465,8 +506,3 @@ def train_expert(
         "zip": zip_path.name,
         "zip_sha256": file_sha256(zip_path),
     }
-    meta["total_wall_s"] = round(time.perf_counter() - t_start, 3)
-    tmp = json_path.with_name(json_path.name + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2) + "\n")
-    tmp.replace(json_path)
-    return zip_path

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from geohat_data.store.reader import DatasetStore, _all_arrays
+from geohat_data.store.reader import DatasetStore, all_arrays
 
 
 def _dir_bytes(path: Path) -> int:
@@ -34,7 +34,7 @@ def store_info(path: str | Path) -> dict[str, Any]:
     total_disk = 0
     total_raw = 0
     for group in ("data", "meta"):
-        for key, arr in _all_arrays(store.root[group]).items():
+        for key, arr in all_arrays(store.root[group]).items():
             disk = _dir_bytes(store.path / group / key)
             raw = int(np.prod(arr.shape)) * (
                 arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0

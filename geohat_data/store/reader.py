@@ -45,14 +45,14 @@ def committed_episode_count(
     return n
 
 
-def _all_arrays(group: zarr.Group, prefix: str = "") -> dict[str, zarr.Array]:
+def all_arrays(group: zarr.Group, prefix: str = "") -> dict[str, zarr.Array]:
     out: dict[str, zarr.Array] = {}
     for name, member in group.members():
         key = f"{prefix}{name}"
         if isinstance(member, zarr.Array):
             out[key] = member
         else:
-            out.update(_all_arrays(member, key + "/"))
+            out.update(all_arrays(member, key + "/"))
     return out
 
 
@@ -80,12 +80,12 @@ class DatasetStore:
         """Re-read the commit state (another process may be appending)."""
         self.root = zarr.open_group(str(self.path), mode="r", zarr_format=3)
         self.attrs = dict(self.root.attrs)
-        self.arrays = _all_arrays(self.root["data"])
+        self.arrays = all_arrays(self.root["data"])
         ends_arr = self.root[EPISODE_ENDS]
         ends = np.asarray(ends_arr[:], dtype=np.int64)
         meta_lengths = [self.root[EPISODE_META].shape[0]] + [
             a.shape[0]
-            for k, a in _all_arrays(self.root["meta"]).items()
+            for k, a in all_arrays(self.root["meta"]).items()
             if k.startswith("pointmap_acc/")
         ]
         n = committed_episode_count(ends, [a.shape[0] for a in self.arrays.values()], meta_lengths)

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from geohat_data.config import key_path, schema_errors
-from geohat_data.store.reader import EPISODE_META, DatasetStore, StoreError, _all_arrays
+from geohat_data.store.reader import EPISODE_META, DatasetStore, StoreError, all_arrays
 from geohat_data.store.stats import dataset_stats
 
 REQUIRED_EPISODE_KEYS = ("source", "task", "length", "index", "start")
@@ -49,7 +49,7 @@ def describe(store: DatasetStore) -> dict[str, Any]:
     """The JSON document the dataset schema validates: root attributes and array shapes/dtypes."""
     arrays = {}
     for group in ("data", "meta"):
-        for key, arr in _all_arrays(store.root[group]).items():
+        for key, arr in all_arrays(store.root[group]).items():
             arrays[f"{group}/{key}"] = {"shape": list(arr.shape), "dtype": str(arr.dtype)}
     arrays[EPISODE_META]["dtype"] = "string"
     return {"attributes": store.attrs, "arrays": arrays}

@@ -40,7 +40,7 @@ from geohat_data.store.reader import (
     FORMAT_VERSION,
     POINTMAP_ACC,
     StoreError,
-    _all_arrays,
+    all_arrays,
     committed_episode_count,
 )
 from geohat_data.store.stats import POINTMAP_HIST_BINS, dataset_stats, pointmap_accumulator
@@ -212,8 +212,8 @@ class EpisodeWriter:
 
     def _recover(self, root: zarr.Group) -> None:
         """Trim everything an interrupted append left past the committed prefix."""
-        data = _all_arrays(root["data"])
-        meta_arrays = {k: a for k, a in _all_arrays(root["meta"]).items() if k != "episode_ends"}
+        data = all_arrays(root["data"])
+        meta_arrays = {k: a for k, a in all_arrays(root["meta"]).items() if k != "episode_ends"}
         ends_arr = root[EPISODE_ENDS]
         ends = np.asarray(ends_arr[:], dtype=np.int64)
         n = committed_episode_count(
@@ -240,7 +240,7 @@ class EpisodeWriter:
         self.embodiment = Embodiment(self.attrs["embodiment"])
         self.cameras = list(self.attrs["cameras"])
         self.layout = self.attrs["geohat_format"]["layout"]
-        self._data = _all_arrays(self.root["data"])
+        self._data = all_arrays(self.root["data"])
         self._encoders = {key: ChunkEncoder.for_array(arr) for key, arr in self._data.items()}
         self._ends_arr = self.root[EPISODE_ENDS]
         self._ends = np.asarray(self._ends_arr[:], dtype=np.int64)

@@ -75,6 +75,11 @@ class GeoHATLitModule(pl.LightningModule):
         self.ema = make_ema(self._trainable, ema_cfg) if ema_cfg.enabled else None
         self._ema_swapped = False
 
+    @property
+    def trainable(self) -> list[torch.nn.Parameter]:
+        """The trained parameters, in named_parameters order (what the optimizer and EMA see)."""
+        return self._trainable
+
     # ------------------------------------------------------------------------ EMA helpers
     def _ema_to_device(self) -> None:
         if (

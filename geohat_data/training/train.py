@@ -172,7 +172,7 @@ def _check_resume(last: Path, meta: Mapping[str, Any]) -> int:
     return loaded.global_step
 
 
-class _RunMonitor:
+class RunMonitor:
     """Callback (built lazily, Lightning is imported inside): loss history and throughput."""
 
     @staticmethod
@@ -457,7 +457,7 @@ def _make_trainer(
                 enable_version_counter=False,
             )
         )
-    monitor = _RunMonitor.make(training.batch_size)
+    monitor = RunMonitor.make(training.batch_size)
     cbs.append(monitor)
     cbs.extend(callbacks)
     # Lightning warns when an epoch has fewer batches than the logging interval (small datasets).

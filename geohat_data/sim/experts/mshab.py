@@ -6,7 +6,7 @@ checkpoints are `mshab_checkpoints/rl/{task}/{subtask}/{target}/{policy.pt, conf
 hub repo arth-shukla/mshab_checkpoints.
 
 Inputs (both agents): `pixels[<camera>_depth]` float32 millimetres (B, 3, 1, 128, 128) = batch,
-3 stacked frames (oldest first), channel, H, W; `state` float32 (B, 42) (see `experts.obs`).
+3 stacked frames (oldest first), channel, H, W; `state` float32 (B, 42) (see `experts.mshab_inputs`).
 Output: the 13-dim `pd_joint_delta_pos` action.
 
 - PPO: NatureCNN per camera on `1 - tanh(depth_mm / 1000)`, features [head, hand, state];
@@ -32,7 +32,8 @@ import torch
 import yaml
 from torch import nn
 
-from geohat_data.sim.experts.obs import (
+from geohat_data.arrays import to_numpy
+from geohat_data.sim.experts.mshab_inputs import (
     MSHAB_CAMERAS,
     MSHAB_FRAME_STACK,
     MSHAB_STATE_DIM,
@@ -663,7 +664,7 @@ class MSHABExpert:
         stacked = self.frames.push(depth_frames(obs, self.cameras, device=self.device))
         state = mshab_state(obs, device=self.device)
         action = self.forward(stacked, state)
-        return action.detach().cpu().numpy().astype(np.float32, copy=False)
+        return to_numpy(action, np.float32)
 
     def describe(self) -> dict[str, Any]:
         """JSON-serializable: algo, checkpoint path and digest, config summary."""

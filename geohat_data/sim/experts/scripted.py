@@ -90,10 +90,10 @@ class FetchArmKinematics:
             joint = frame.joint
             off = np.eye(4)
             if joint.offset is not None:
-                off = joint.offset.get_matrix()[0].detach().cpu().numpy().astype(np.float64)
+                off = to_numpy(joint.offset.get_matrix()[0], np.float64)
             self._offsets.append(off)
             if joint.joint_type == "revolute":
-                axis = joint.axis.detach().cpu().numpy()
+                axis = to_numpy(joint.axis)
                 k = int(np.argmax(np.abs(axis)))
                 if not np.isclose(abs(axis[k]), 1.0) or axis[k] < 0:
                     raise RuntimeError(f"unsupported joint axis {axis} of {joint.name}")

@@ -13,7 +13,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -125,19 +125,11 @@ class BagConvertReport:
     store_created: bool = False
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "out_path": self.out_path,
-            "recordings": self.recordings,
-            "converted": self.converted,
-            "skipped_existing": self.skipped_existing,
-            "failed": self.failed,
-            "episodes": self.episodes,
-            "steps": self.steps,
-            "recorded_s": round(self.recorded_s, 3),
-            "wall_s": round(self.wall_s, 3),
-            "failures": list(self.failures),
-            "skipped": list(self.skipped),
-        }
+        """The report without its screen lines and per-recording sync details (in the store)."""
+        out = asdict(self)
+        for key in ("lines", "syncs", "store_created"):
+            out.pop(key)
+        return out | {"recorded_s": round(self.recorded_s, 3), "wall_s": round(self.wall_s, 3)}
 
     def summary(self) -> str:
         head = (

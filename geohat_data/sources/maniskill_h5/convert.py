@@ -8,7 +8,7 @@ datasets through `read`, the first-success cut through `truncate`, the Episode t
 from __future__ import annotations
 
 from collections.abc import Collection, Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,19 +47,7 @@ class H5ConvertReport:
         self.skipped.append({"trajectory": trajectory, "kind": kind, "reason": reason})
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "source_file": self.source_file,
-            "source_digest": self.source_digest,
-            "trajectories": self.trajectories,
-            "converted": self.converted,
-            "skipped_failed": self.skipped_failed,
-            "skipped_bad": self.skipped_bad,
-            "skipped_existing": self.skipped_existing,
-            "steps": self.steps,
-            "actions_clipped": self.actions_clipped,
-            "skipped": list(self.skipped),
-            "out_path": self.out_path,
-        }
+        return asdict(self)
 
     def summary(self) -> str:
         lines = [
