@@ -48,3 +48,49 @@ def test_every_subpackage_is_listed() -> None:
         if "__pycache__" not in p.parts
     }
     assert found <= listed, f"add to [tool.setuptools] packages: {sorted(found - listed)}"
+
+
+def _requirements() -> list:
+    import tomllib
+
+    from packaging.requirements import Requirement
+
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    return [Requirement(d) for d in deps]
+
+
+def test_dependencies_are_ranges_the_tested_versions_satisfy() -> None:
+    """No exact pins (a researcher keeps their CUDA torch), and the environment the tests run in
+    (the README's tested versions) lies inside every declared range."""
+    from importlib.metadata import version
+
+    for req in _requirements():
+        assert not any(s.operator in ("==", "===") for s in req.specifier), f"{req}: pinned"
+        if req.marker is None or req.marker.evaluate():
+            installed = version(req.name)
+            assert req.specifier.contains(installed, prereleases=True), (req, installed)
+
+
+def test_zarr_follows_the_python_version() -> None:
+    """zarr 3.1 on Python 3.11 (3.2 needs 3.12), a newer zarr 3 allowed on 3.12."""
+    zarr = [r for r in _requirements() if r.name == "zarr"]
+    for py, allows_32 in (("3.11", False), ("3.12", True)):
+        applying = [r for r in zarr if r.marker is None or r.marker.evaluate({"python_version": py})]
+        assert len(applying) == 1, (py, applying)
+        assert applying[0].specifier.contains("3.1.6")
+        assert applying[0].specifier.contains("3.2.0") is allows_32
+
+
+def test_pip_resolves_the_declared_ranges_against_this_environment(tmp_path: Path) -> None:
+    """pip's own resolver: installing the package here needs nothing but the package itself."""
+    import json
+
+    report = tmp_path / "report.json"
+    out = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--dry-run", "--no-build-isolation", "-q",
+         "--report", str(report), str(REPO)],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    names = [i["metadata"]["name"] for i in json.loads(report.read_text())["install"]]
+    assert names == ["geohat-data"], names
