@@ -139,3 +139,18 @@ def test_from_dict_rejects_unknown_keys_and_keeps_tuples_as_lists() -> None:
     assert cfg.geometry.hidden_dims == (32, 16)
     assert cfg.to_dict()["geometry"]["hidden_dims"] == [32, 16]
     assert PolicyConfig.from_dict(None) == PolicyConfig()
+
+
+def test_schema_and_dataclasses_name_the_same_training_keys() -> None:
+    """The training section's keys are declared twice by necessity (JSON Schema for the files,
+    dataclasses for the code): they must name the same keys, the loader's from DatasetConfig."""
+    from geohat_data.config import load_schema
+    from geohat_data.dataset import DatasetConfig
+
+    section = load_schema("train")["$defs"]["training"]
+    assert section.get("additionalProperties") is False
+    assert set(section["properties"]) == set(DEFAULT_TRAINING)
+    assert set(DatasetConfig.TRAINING_KEYS) <= set(DEFAULT_TRAINING)
+    for key in DatasetConfig.TRAINING_KEYS:
+        default = getattr(TrainingConfig().data, key)
+        assert DEFAULT_TRAINING[key] == (list(default) if isinstance(default, tuple) else default)
