@@ -55,26 +55,16 @@ def build_store(path: Path, episodes: int, length: int) -> None:
 
 
 def _meta(store: Path, batch: int) -> tuple[Any, Any]:
-    """The run description train() would build (RunMeta), and the data module."""
-    from geohat_data.policy.config import PolicyConfig
+    """The run description train() builds (RunMeta), and the data module."""
     from geohat_data.training.config import TrainingConfig, load_train_config
     from geohat_data.training.datamodule import GeoHATDataModule
-    from geohat_data.training.meta import RunMeta
+    from geohat_data.training.train import run_meta
 
     cfg = load_train_config(CONFIG, {"training.batch_size": batch, "training.val_fraction": 0.0})
     training = TrainingConfig.from_dict(cfg["training"])
     dm = GeoHATDataModule.from_config(store, training, cache="ram", num_workers=0)
     dm.setup("fit")
-    meta = RunMeta(
-        model=PolicyConfig.from_dict(cfg["model"]),
-        training=training,
-        state_dim=dm.state_dim,
-        arm_dim=dm.arm_dim,
-        base_dim=dm.base_dim,
-        camera_names=dm.camera_names,
-        normalizers=dm.normalizers_dict(),
-    )
-    return meta, dm
+    return run_meta(dm, cfg, CONFIG, training, [store]), dm
 
 
 def fit_samples_per_s(

@@ -293,7 +293,7 @@ def train(
         paths, training, cache=cache, cache_dir=cache_dir, progress=None if progress else False
     )
     dm.setup("fit")
-    meta = _run_meta(dm, cfg, config_name, training, paths)
+    meta = run_meta(dm, cfg, config_name, training, paths)
     start_step = _check_resume(last, meta.to_dict()) if last.exists() else 0
 
     pl_seed(training.seed + start_step)
@@ -375,7 +375,7 @@ def pl_seed(seed: int) -> None:
     pl.seed_everything(int(seed), workers=True, verbose=False)
 
 
-def _run_meta(
+def run_meta(
     dm: Any, cfg: Mapping[str, Any], config_name: str, training: TrainingConfig, paths: list[Path]
 ) -> RunMeta:
     """The run's RunMeta from its configs and the loaded data module."""
