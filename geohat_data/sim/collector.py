@@ -24,7 +24,6 @@ dims zeroed where the task says so (MS-HAB's FetchActionWrapper).
 from __future__ import annotations
 
 import importlib
-import multiprocessing as mp
 import os
 import queue
 import time
@@ -46,8 +45,7 @@ from geohat_data.sim.runtime import (
     make_env,
     num_envs_of,
     plan_env_batching,
-    stop_workers,
-    worker_messages,
+    run_worker_pool,
 )
 
 
@@ -788,44 +786,25 @@ def _collect_with_workers(
     report: CollectReport,
     exclude: list[Any],
 ) -> dict[str, Any]:
-    ctx = mp.get_context("spawn")
-    tasks: Any = ctx.Queue()
-    results: Any = ctx.Queue()
-    procs = [
-        ctx.Process(target=_worker_main, args=(spec, exclude, tasks, results), daemon=True)
-        for _ in range(workers)
-    ]
-    for p in procs:
-        p.start()
     in_flight = 0
-    expert_desc: dict[str, Any] = {}
-    try:
-        # Every result is answered with exactly one task (a seed, or None to stop that worker),
-        # so a worker never waits for a task that will not come.
-        needed = report.wanted - report.accepted
-        for i in range(workers):
-            if i < needed:
-                tasks.put(next(seeds))
-                in_flight += 1
-            else:
-                tasks.put(None)
-        for kind, payload in worker_messages(results, procs, "collection"):
-            if kind == "ready":
-                expert_desc = payload
-                report.expert = payload
-            elif kind == "result":
-                in_flight -= 1
-                handle(payload)
-                if want_more() and in_flight < report.wanted - report.accepted:
-                    tasks.put(next(seeds))
-                    in_flight += 1
-                else:
-                    tasks.put(None)
-    finally:
-        for _ in procs:
-            tasks.put(None)
-        stop_workers(procs)
-    return expert_desc
+
+    def next_job() -> int | None:
+        nonlocal in_flight
+        # At most as many attempts in flight as could still be needed.
+        if want_more() and in_flight < report.wanted - report.accepted:
+            in_flight += 1
+            return next(seeds)
+        return None
+
+    for kind, payload in run_worker_pool(
+        _worker_main, (spec, exclude), workers, next_job, "collection"
+    ):
+        if kind == "ready":
+            report.expert = payload
+        elif kind == "result":
+            in_flight -= 1
+            handle(payload)
+    return report.expert
 
 
 # ------------------------------------------------------------------------- planning a run

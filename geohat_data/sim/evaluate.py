@@ -25,7 +25,6 @@ collector); `workers=0` runs in this process over a batch of `num_envs` envs (th
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import time
 import traceback
@@ -332,29 +331,20 @@ def _run_with_workers(
     handle: Callable[[EpisodeResult], None],
     on_predict: Callable[[float], None],
 ) -> None:
-    from geohat_data.sim.runtime import stop_workers, worker_messages
+    from geohat_data.sim.runtime import run_worker_pool
 
-    ctx = mp.get_context("spawn")
-    jobs: Any = ctx.Queue()
-    results: Any = ctx.Queue()
-    for job in todo:
-        jobs.put(job)
-    for _ in range(workers):
-        jobs.put(None)
-    procs = [
-        ctx.Process(target=_worker_main, args=(cfg, jobs, results), daemon=True)
-        for _ in range(workers)
-    ]
-    for p in procs:
-        p.start()
-    try:
-        for kind, payload in worker_messages(results, procs, "evaluation"):
-            if kind == "result":
-                handle(payload)
-            elif kind == "predict":
-                on_predict(payload)
-    finally:
-        stop_workers(procs)
+    pending = list(todo)
+    for kind, payload in run_worker_pool(
+        _worker_main,
+        (cfg,),
+        workers,
+        lambda: pending.pop(0) if pending else None,
+        "evaluation",
+    ):
+        if kind == "result":
+            handle(payload)
+        elif kind == "predict":
+            on_predict(payload)
 
 
 # ------------------------------------------------------------------------------- evaluate

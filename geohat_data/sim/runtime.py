@@ -209,6 +209,38 @@ def worker_messages(results: Any, procs: list[Any], what: str) -> Any:
             yield kind, payload
 
 
+def run_worker_pool(
+    target: Any, args: tuple[Any, ...], workers: int, next_job: Any, what: str
+) -> Any:
+    """The local worker pool of `collect` and `evaluate` (the seam a cluster backend replaces):
+    `workers` spawned processes each run `target(*args, jobs, results)`; every worker gets one
+    job to start with and one more for each "result" it reports (`next_job()`, None when there
+    is no more work, which stops that worker), so work goes only to idle workers and none waits
+    for a job that will not come. Yields every (kind, payload) message but "exit"; a worker's
+    error is raised here. Workers left running are stopped on the way out."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    jobs: Any = ctx.Queue()
+    results: Any = ctx.Queue()
+    procs = [
+        ctx.Process(target=target, args=(*args, jobs, results), daemon=True) for _ in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    try:
+        for _ in procs:
+            jobs.put(next_job())
+        for kind, payload in worker_messages(results, procs, what):
+            yield kind, payload
+            if kind == "result":
+                jobs.put(next_job())
+    finally:
+        for _ in procs:
+            jobs.put(None)
+        stop_workers(procs)
+
+
 def stop_workers(procs: list[Any], timeout_s: float = 10.0) -> None:
     """Join the workers within `timeout_s` in all; terminate the ones still running."""
     import time
