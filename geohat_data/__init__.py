@@ -14,7 +14,7 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "GeoHATDataset": "geohat_data.dataset",
-    "Normalizer": "geohat_data.dataset",
+    "Normalizer": "geohat_data.normalize",
     "pointmap_from_depth": "geohat_data.geometry",
     "patch_statistics": "geohat_data.geometry",
     "EpisodeWriter": "geohat_data.store.writer",

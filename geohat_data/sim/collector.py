@@ -41,6 +41,7 @@ from geohat_data.robots import fetch
 from geohat_data.sim.recorder import FrameRecorder
 from geohat_data.sim.rollout import Slot, run_episodes
 from geohat_data.sim.runtime import (
+    env_count,
     limit_worker_threads,
     make_env,
     num_envs_of,
@@ -91,13 +92,11 @@ class RolloutSpec:
         )
 
     def num_envs(self, backend: str) -> int:
-        """The task's parallel envs for 'gpu' / 'cpu'."""
-        key = "cpu" if backend in ("cpu", "physx_cpu") else "gpu"
-        if key not in self.num_envs_table:
-            raise ValueError(
-                f"task '{self.task}' declares no num_envs for the {key} sim: pass --num-envs"
-            )
-        return int(self.num_envs_table[key])
+        """The task's parallel envs for a sim backend."""
+        try:
+            return env_count(self.num_envs_table, backend)
+        except ValueError as exc:
+            raise ValueError(f"task '{self.task}': {exc}") from None
 
     @property
     def stops_at_success(self) -> bool:

@@ -51,6 +51,17 @@ def is_gpu_backend(backend: str | None) -> bool:
     return resolve_backend(backend) != "cpu"
 
 
+def env_count(table: Mapping[str, int], backend: str | None) -> int:
+    """A task's parallel envs for a sim backend from its `num_envs` table ({"gpu": n, "cpu": m}).
+    ValueError when the table has no entry for that sim."""
+    key = "cpu" if resolve_backend(backend) == "cpu" else "gpu"
+    if key not in table:
+        raise ValueError(
+            f"num_envs has no entry for the {key} sim (declared: {sorted(table)}): pass --num-envs"
+        )
+    return int(table[key])
+
+
 def usable_cpus() -> int:
     """CPUs this process may run on: its affinity (taskset, containers, SLURM), not the
     machine's core count."""

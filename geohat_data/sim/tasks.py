@@ -245,19 +245,13 @@ class TaskSpec:
         return int(self.spec.get("seed", 0))
 
     def num_envs(self, backend: str | None = None) -> int:
-        """Parallel envs for `backend` ('gpu' / 'cpu'; default: the task's sim_backend, 'auto'
-        meaning gpu where declared)."""
-        table = self.spec["num_envs"]
-        backend = backend or self.sim_backend
-        key = {"physx_cuda": "gpu", "physx_cpu": "cpu"}.get(backend, backend)
-        if key == "auto":
-            key = "gpu" if "gpu" in table else "cpu"
-        if key not in table:
-            raise ConfigError(
-                f"{self.source}: tasks/{self.name}: num_envs has no entry for sim backend "
-                f"'{backend}' (declared: {sorted(table)})"
-            )
-        return int(table[key])
+        """Parallel envs for `backend` (any ManiSkill name; default: the task's sim_backend)."""
+        from geohat_data.sim.runtime import env_count
+
+        try:
+            return env_count(self.spec["num_envs"], backend or self.sim_backend)
+        except ValueError as exc:
+            raise ConfigError(f"{self.source}: tasks/{self.name}: {exc}") from None
 
     # -- what is recorded
     @property

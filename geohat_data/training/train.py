@@ -80,9 +80,14 @@ class TrainResult:
         return asdict(self)
 
 
+def _uses_gpu(accelerator: str) -> bool:
+    """Whether a Lightning accelerator name runs on CUDA here."""
+    return accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+
+
 def resolve_precision(precision: str | None, accelerator: str) -> str:
     """Lightning precision: 'auto' -> bf16-mixed on a bf16-capable GPU, 32-true otherwise."""
-    gpu = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+    gpu = _uses_gpu(accelerator)
     if precision in (None, "auto"):
         return "bf16-mixed" if gpu and torch.cuda.is_bf16_supported() else "32-true"
     if precision == "32":
@@ -94,7 +99,7 @@ def resolve_precision(precision: str | None, accelerator: str) -> str:
 
 
 def _expected_world_size(devices: Any, accelerator: str) -> int:
-    gpu = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+    gpu = _uses_gpu(accelerator)
     if isinstance(devices, int):
         return max(1, devices if devices > 0 else (torch.cuda.device_count() if gpu else 1))
     if isinstance(devices, (list, tuple)):
