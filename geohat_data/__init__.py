@@ -1,7 +1,7 @@
 """geohat-data: datasets, demo collection and training for GeoHAT.
 
 Public API (imported lazily, so `import geohat_data` stays light and torch loads only when
-GeoHATDataset is used): GeoHATDataset, pointmap_from_depth, patch_statistics, EpisodeWriter,
+GeoHATDataset is used): GeoHATDataset, DatasetConfig, Normalizer, pointmap_from_depth, patch_statistics, EpisodeWriter,
 open_store, validate_store, Embodiment, Episode, CameraFrames.
 """
 
@@ -14,6 +14,7 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "GeoHATDataset": "geohat_data.dataset",
+    "DatasetConfig": "geohat_data.dataset",
     "Normalizer": "geohat_data.normalize",
     "pointmap_from_depth": "geohat_data.geometry",
     "patch_statistics": "geohat_data.geometry",
