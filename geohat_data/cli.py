@@ -45,14 +45,20 @@ def info(path: Path, as_json: bool) -> None:
 @click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 @click.option("--no-images", is_flag=True, help="Skip the per-pixel PointMap checks (fast).")
-def validate(path: Path, as_json: bool, no_images: bool) -> None:
+@click.option(
+    "--deep",
+    is_flag=True,
+    help="Also read every chunk of every array and check its crc32c checksum: lists each "
+    "damaged chunk with the episodes it touches (reads the whole dataset).",
+)
+def validate(path: Path, as_json: bool, no_images: bool, deep: bool) -> None:
     """Check the dataset at PATH against schemas/dataset.schema.json and the format invariants
     (lengths, monotonic episode ends, finite values, PointMaps zero exactly where invalid,
     complete attributes, statistics). Exits 1 when any error is found."""
     from geohat_data.store.validate import validate_store
 
     report = validate_store(
-        path, images=not no_images, progress=not as_json and sys.stderr.isatty()
+        path, images=not no_images, deep=deep, progress=not as_json and sys.stderr.isatty()
     )
     if as_json:
         click.echo(json.dumps(report.to_dict(), indent=2))
@@ -63,8 +69,10 @@ def validate(path: Path, as_json: bool, no_images: bool) -> None:
             click.echo(f"note  {note}")
         s = report.summary
         status = "valid" if report.ok else f"INVALID ({len(report.errors)} error(s))"
+        unread = "" if deep else " (RGB chunks not read: --deep reads and checks every chunk)"
         click.echo(
             f"{path}: {status}; {s.get('episodes', '?')} episodes, {s.get('steps', '?')} steps"
+            + (unread if report.ok else "")
         )
     sys.exit(0 if report.ok else 1)
 

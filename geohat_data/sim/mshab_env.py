@@ -459,7 +459,7 @@ def make_mshab_env(
     observations, as MS-HAB's recorder sees them (the MS-HAB expert stacks frames and assembles
     the 42-dim state itself). Does not check requirements: the run's driver did that once
     (`require_mshab`)."""
-    from geohat_data.sim.runtime import resolve_backend
+    from geohat_data.sim.runtime import resolve_backend, with_render_backend
 
     backend = resolve_backend(sim_backend or task.sim_backend)
     paths = resolve_paths(task, asset_dir=asset_dir)
@@ -478,7 +478,7 @@ def make_mshab_env(
         scene_builder_cls=plan_data.dataset,
         spawn_data_fp=paths.spawn_data,
     )
-    return gym.make(task.env_id, **kwargs)
+    return gym.make(task.env_id, **with_render_backend(kwargs))
 
 
 def make_collect_env(spec: Any, num_envs: int) -> Any:

@@ -129,6 +129,17 @@ def plan_env_batching(
 
 
 # ------------------------------------------------------------------------------ envs
+def with_render_backend(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """`kwargs` with the render device for this machine unless they name one: ManiSkill's
+    default ("gpu", i.e. sapien_cuda) warns and falls back to the CPU on a machine without
+    CUDA, so such a machine asks for the CPU renderer directly."""
+    if "render_backend" in kwargs:
+        return kwargs
+    import torch
+
+    return {**kwargs, "render_backend": "gpu" if torch.cuda.is_available() else "cpu"}
+
+
 def make_gym_env(spec: Any, num_envs: int = 1) -> Any:
     """gym.make the spec's env (importing the modules that register it first)."""
     import importlib
@@ -140,7 +151,7 @@ def make_gym_env(spec: Any, num_envs: int = 1) -> Any:
     kwargs = dict(spec.env_kwargs)
     if num_envs > 1:
         kwargs["num_envs"] = num_envs
-    return gym.make(spec.env_id, **kwargs)
+    return gym.make(spec.env_id, **with_render_backend(kwargs))
 
 
 def make_env(spec: Any, num_envs: int = 1) -> Any:

@@ -88,7 +88,10 @@ def make_state_env(
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
     _import_setup_modules(setup_modules)
-    env = CPUGymWrapper(gym.make(env_id, **state_env_kwargs(env_kwargs)), record_metrics=False)
+    from geohat_data.sim.runtime import with_render_backend
+
+    kwargs = with_render_backend(state_env_kwargs(env_kwargs))
+    env = CPUGymWrapper(gym.make(env_id, **kwargs), record_metrics=False)
     if monitor:
         from stable_baselines3.common.monitor import Monitor
 
@@ -169,7 +172,9 @@ def evaluate(
     limit = max_steps if max_steps is not None else 10_000
     result = EvalResult(episodes=episodes, successes=0)
     t0 = time.perf_counter()
-    env = gym.make(env_id, **kwargs)
+    from geohat_data.sim.runtime import with_render_backend
+
+    env = gym.make(env_id, **with_render_backend(kwargs))
     try:
         for k in range(episodes):
             ep_seed = seed + k

@@ -66,16 +66,18 @@ def record_demo_episodes(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
+    from geohat_data.sim.runtime import with_render_backend
+
     with mock.patch.object(download_asset, "prompt_yes_no", _refuse_download):
-        env = gym.make(
-            env_id,
-            robot_uids=robot_uids,
-            obs_mode=obs_mode,
-            control_mode=CONTROL_MODE,
-            sensor_configs={"width": SENSOR_SIZE_PX, "height": SENSOR_SIZE_PX},
-            max_episode_steps=max_steps,
-            render_mode=None,
-        )
+        kwargs = {
+            "robot_uids": robot_uids,
+            "obs_mode": obs_mode,
+            "control_mode": CONTROL_MODE,
+            "sensor_configs": {"width": SENSOR_SIZE_PX, "height": SENSOR_SIZE_PX},
+            "max_episode_steps": max_steps,
+            "render_mode": None,
+        }
+        env = gym.make(env_id, **with_render_backend(kwargs))
         env = RecordEpisode(
             env,
             str(out_dir),

@@ -18,10 +18,11 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import google_crc32c
 import numpy as np
 import zarr
 from zarr.abc.codec import ArrayArrayCodec, BytesBytesCodec
-from zarr.codecs import BloscCodec, BytesCodec, TransposeCodec
+from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, TransposeCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import LocalStore
@@ -43,7 +44,7 @@ class ChunkEncoder:
     def for_array(cls, array: zarr.Array) -> ChunkEncoder | None:
         """An encoder, or None where zarr must do the writing (sharding, chunks that split
         a step, codecs other than transpose / numcodecs filters / bytes / Blosc / numcodecs
-        compressors, or a zarr whose codec objects no longer expose their numcodecs codec)."""
+        compressors / crc32c, or a zarr whose codec objects no longer expose their numcodecs codec)."""
         meta = array.metadata
         if getattr(meta, "zarr_format", None) != 3 or array.shards is not None:
             return None
@@ -58,6 +59,8 @@ class ChunkEncoder:
                 codecs.append(("filter", numcodec))
             elif isinstance(codec, BytesCodec):
                 codecs.append(("bytes", codec.endian.value if codec.endian else None))
+            elif isinstance(codec, Crc32cCodec):
+                codecs.append(("crc32c", None))
             elif isinstance(codec, BloscCodec) and hasattr(codec, "_blosc_codec"):
                 codecs.append(("compress", codec._blosc_codec))
             elif isinstance(codec, BytesBytesCodec) and numcodec is not None:
@@ -81,6 +84,11 @@ class ChunkEncoder:
                     if x.dtype != want:
                         x = x.astype(want)
                 x = np.ravel(x).view(np.uint8)
+            elif kind == "crc32c":  # the zarr v3 crc32c codec: the CRC-32C, little-endian, appended
+                crc = google_crc32c.value(memoryview(np.ascontiguousarray(x)).cast("B"))
+                x = np.concatenate(
+                    [np.ravel(x).view(np.uint8), np.frombuffer(crc.to_bytes(4, "little"), np.uint8)]
+                )
             else:
                 out = codec.encode(x)
                 x = out if isinstance(out, np.ndarray) else np.frombuffer(out, np.uint8)

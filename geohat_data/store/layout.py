@@ -9,11 +9,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from zarr.codecs import BloscCodec, TransposeCodec
+from zarr.codecs import BloscCodec, Crc32cCodec, TransposeCodec
 
-from geohat_data.config import ConfigError, load_file, resolve_pipeline
+from geohat_data.config import (
+    ConfigError,
+    deep_merge,
+    load_file,
+    resolve_pipeline,
+    validate_against,
+)
 
-DEFAULT_LAYOUT = "geohat_v1"
+DEFAULT_LAYOUT = "geohat_v2"
 
 
 @dataclass(frozen=True)
@@ -29,9 +35,17 @@ class ArraySpec:
 
 
 def load_layout(name_or_path: str = DEFAULT_LAYOUT) -> dict[str, Any]:
-    """Load and schema-check a layout file (`pipelines/layouts/<name>.yaml` or a path)."""
+    """Load and schema-check a layout file (`pipelines/layouts/<name>.yaml` or a path); a
+    layout naming a `base` is that layout with its own keys on top."""
     path = resolve_pipeline("layouts", name_or_path)
-    layout = load_file(path, "layout")
+    layout = load_file(path)
+    if not isinstance(layout, dict):
+        raise ConfigError(f"{path}: a layout is a mapping")
+    if "base" in layout:
+        own = {k: v for k, v in layout.items() if k != "base"}
+        base = load_layout(str(layout["base"]))
+        layout = deep_merge(base, own)
+    validate_against(layout, "layout", str(path))
     for group in ("camera_arrays", "step_arrays"):
         for key, spec in layout[group].items():
             if spec["codec"] not in layout["codecs"]:
@@ -39,6 +53,11 @@ def load_layout(name_or_path: str = DEFAULT_LAYOUT) -> dict[str, Any]:
                     f"{path}: {group}/{key}/codec '{spec['codec']}' is not defined under codecs"
                 )
     return layout
+
+
+def has_checksum(layout: dict[str, Any]) -> bool:
+    """True when the layout stores a crc32c checksum with every chunk."""
+    return layout.get("checksum", "none") == "crc32c"
 
 
 def _resolve_shape(shape: list[Any], sizes: dict[str, int], where: str) -> tuple[int, ...]:
@@ -77,8 +96,9 @@ def array_specs(
     return specs
 
 
-def zarr_codecs(codec: dict[str, Any], spec: ArraySpec) -> dict[str, Any]:
-    """`filters` and `compressors` arguments for `zarr.Group.create_array`."""
+def zarr_codecs(codec: dict[str, Any], spec: ArraySpec, checksum: bool = False) -> dict[str, Any]:
+    """`filters` and `compressors` arguments for `zarr.Group.create_array`; `checksum` ends the
+    chain with crc32c (it must come last: it covers the bytes as stored)."""
     from zarr.codecs.numcodecs import Delta, FixedScaleOffset
 
     filters: list[Any] = []
@@ -108,6 +128,8 @@ def zarr_codecs(codec: dict[str, Any], spec: ArraySpec) -> dict[str, Any]:
         if "typesize" in b:
             kwargs["typesize"] = b["typesize"]
         compressors.append(BloscCodec(**kwargs))
+    if checksum:
+        compressors.append(Crc32cCodec())
     return {"filters": filters, "compressors": compressors}
 
 

@@ -1,4 +1,6 @@
-"""One writer per store: an advisory `flock` on `<store>/.writer.lock` that names its holder.
+"""One writer per store: an advisory `flock` on `.<store name>.lock` beside the store (outside
+it, where zarr never looks, and where it already exists before the store is created in a
+temporary sibling and renamed into place), naming its holder.
 
 The kernel drops a `flock` when its process dies (even by SIGKILL), so a lock left by a dead
 writer is recovered by simply taking it again; the file's text only tells a second writer who
@@ -15,7 +17,15 @@ import sys
 import time
 from pathlib import Path
 
-LOCK_NAME = ".writer.lock"
+# Where earlier writers kept the lock: inside the store (zarr lists it as an unknown file).
+# The next writer removes it.
+LEGACY_LOCK_NAME = ".writer.lock"
+
+
+def lock_path(store_path: str | Path) -> Path:
+    """The lock file of the store at `store_path`: `.<name>.lock` in its parent folder."""
+    store = Path(store_path).absolute()
+    return store.parent / f".{store.name}.lock"
 
 
 class StoreLockedError(RuntimeError):
@@ -26,7 +36,8 @@ class StoreLock:
     """Exclusive writer lock of a store directory (a context manager)."""
 
     def __init__(self, store_path: str | Path) -> None:
-        self.path = Path(store_path) / LOCK_NAME
+        self.store = Path(store_path)
+        self.path = lock_path(store_path)
         self._fd: int | None = None
 
     def acquire(self) -> StoreLock:
@@ -38,7 +49,7 @@ class StoreLock:
             holder = self._read_holder(fd)
             os.close(fd)
             raise StoreLockedError(
-                f"{self.path.parent} is being written by {holder}; only one writer may hold a "
+                f"{self.store} is being written by {holder}; only one writer may hold a "
                 f"store: wait for it to finish or stop it (the lock frees itself when it exits)"
             ) from None
         info = {

@@ -17,15 +17,17 @@ import zarr
 
 from geohat_data.embodiment import Embodiment
 from geohat_data.episode import CameraFrames, Episode
+from geohat_data.store.integrity import (
+    StoreError,
+    checked_read,
+    explain_unopenable,
+    is_interrupted_creation,
+)
 
 FORMAT_VERSION = 1
 EPISODE_ENDS = "meta/episode_ends"
 EPISODE_META = "meta/episodes"
 POINTMAP_ACC = "meta/pointmap_acc"
-
-
-class StoreError(RuntimeError):
-    """The path is not a readable geohat store, or the store is damaged."""
 
 
 def committed_episode_count(
@@ -62,11 +64,19 @@ class DatasetStore:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not (self.path / "zarr.json").is_file():
+            if not self.path.exists():
+                raise StoreError(f"{self.path}: no such dataset")
+            if is_interrupted_creation(self.path):
+                raise StoreError(explain_unopenable(self.path, FileNotFoundError("zarr.json")))
             raise StoreError(f"{self.path}: not a zarr store (no zarr.json)")
         try:
-            self.root = zarr.open_group(str(self.path), mode="r", zarr_format=3)
-        except Exception as exc:  # zarr raises several types for a damaged group
-            raise StoreError(f"{self.path}: cannot open as a zarr v3 group: {exc}") from exc
+            self.refresh()
+        except Exception as exc:  # zarr and json raise many types for a damaged store
+            raise StoreError(explain_unopenable(self.path, exc)) from exc
+
+    def refresh(self) -> None:
+        """Re-read the commit state (another process may be appending)."""
+        self.root = zarr.open_group(str(self.path), mode="r", zarr_format=3)
         self.attrs: dict[str, Any] = dict(self.root.attrs)
         fmt = self.attrs.get("geohat_format", {})
         if fmt.get("version") != FORMAT_VERSION:
@@ -74,15 +84,8 @@ class DatasetStore:
                 f"{self.path}: not a geohat dataset of format version {FORMAT_VERSION} "
                 f"(root attribute geohat_format = {fmt or 'missing'})"
             )
-        self.refresh()
-
-    def refresh(self) -> None:
-        """Re-read the commit state (another process may be appending)."""
-        self.root = zarr.open_group(str(self.path), mode="r", zarr_format=3)
-        self.attrs = dict(self.root.attrs)
         self.arrays = all_arrays(self.root["data"])
-        ends_arr = self.root[EPISODE_ENDS]
-        ends = np.asarray(ends_arr[:], dtype=np.int64)
+        ends = checked_read(self.path, self.root[EPISODE_ENDS]).astype(np.int64)
         meta_lengths = [self.root[EPISODE_META].shape[0]] + [
             a.shape[0]
             for k, a in all_arrays(self.root["meta"]).items()
@@ -127,7 +130,8 @@ class DatasetStore:
 
     @cached_property
     def _meta_cache(self) -> list[dict[str, Any]]:
-        raw = self.root[EPISODE_META][: self.num_episodes] if self.num_episodes else []
+        n = self.num_episodes
+        raw = checked_read(self.path, self.root[EPISODE_META], 0, n) if n else []
         return [json.loads(str(s)) for s in raw]
 
     def episode_meta(self, index: int) -> dict[str, Any]:
@@ -142,7 +146,7 @@ class DatasetStore:
         if key not in self.arrays:
             raise KeyError(f"{self.path}: no array data/{key} (has: {sorted(self.arrays)})")
         stop = self.num_steps if stop is None else min(stop, self.num_steps)
-        return np.asarray(self.arrays[key][start:stop])
+        return checked_read(self.path, self.arrays[key], start, stop)
 
     def load_episode(self, index: int) -> Episode:
         sl = self.episode_slice(index)
@@ -166,7 +170,7 @@ class DatasetStore:
         n = self.num_episodes
         return {
             cam: {
-                name: np.asarray(self.root[f"{POINTMAP_ACC}/{cam}/{name}"][:n])
+                name: checked_read(self.path, self.root[f"{POINTMAP_ACC}/{cam}/{name}"], 0, n)
                 for name in ("count", "moments", "hist")
             }
             for cam in self.cameras

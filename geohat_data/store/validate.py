@@ -16,7 +16,21 @@ import numpy as np
 from tqdm import tqdm
 
 from geohat_data.config import key_path, schema_errors
-from geohat_data.store.reader import EPISODE_META, DatasetStore, StoreError, all_arrays
+from geohat_data.store.integrity import (
+    BadChunk,
+    CorruptChunkError,
+    checked_read,
+    episodes_of_rows,
+    has_checksums,
+    scan_chunks,
+)
+from geohat_data.store.reader import (
+    EPISODE_ENDS,
+    EPISODE_META,
+    DatasetStore,
+    StoreError,
+    all_arrays,
+)
 from geohat_data.store.stats import dataset_stats
 
 REQUIRED_EPISODE_KEYS = ("source", "task", "length", "index", "start")
@@ -30,6 +44,7 @@ class ValidationReport:
     errors: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
+    corrupted_chunks: list[BadChunk] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -42,6 +57,7 @@ class ValidationReport:
             "errors": self.errors,
             "notes": self.notes,
             "summary": self.summary,
+            "corrupted_chunks": [b.to_dict() for b in self.corrupted_chunks],
         }
 
 
@@ -102,7 +118,8 @@ def _check_commits(store: DatasetStore, report: ValidationReport) -> None:
 
 
 def _check_episode_meta(store: DatasetStore, report: ValidationReport) -> None:
-    raw = store.root[EPISODE_META][: store.num_episodes] if store.num_episodes else []
+    n = store.num_episodes
+    raw = checked_read(store.path, store.root[EPISODE_META], 0, n) if n else []
     lengths, starts = store.episode_lengths, store.episode_starts
     for i, text in enumerate(raw):
         where = f"meta/episodes[{i}]"
@@ -228,10 +245,49 @@ def _check_stats(store: DatasetStore, report: ValidationReport) -> None:
             )
 
 
+def _check_chunks(store: DatasetStore, report: ValidationReport, progress: bool) -> None:
+    """--deep: read every committed chunk of every array; each one that fails its checksum or
+    no longer decodes is an error naming the episodes it touches."""
+    n_eps, n_steps = store.num_episodes, store.num_steps
+    arrays: list[tuple[str, Any, int]] = []
+    for group in ("data", "meta"):
+        for key, arr in all_arrays(store.root[group]).items():
+            name = f"{group}/{key}"
+            rows = n_steps if group == "data" else n_eps
+            arrays.append((name, arr, arr.shape[0] if name == EPISODE_ENDS else rows))
+    unchecked = sorted(name for name, arr, _ in arrays if not has_checksums(arr))
+    if unchecked:
+        report.notes.append(
+            f"--deep: {len(unchecked)} array(s) store no checksums (layout "
+            f"{store.attrs['geohat_format']['layout'].get('name')}): chunks that no longer decode "
+            f"are found, changed bytes that still decode are not"
+        )
+    total = sum(-(-rows // int(arr.chunks[0])) for _, arr, rows in arrays)
+    bar = tqdm(total=total, desc="validate --deep", unit="chunk", disable=not progress)
+    for name, arr, rows in arrays:
+        for bad in scan_chunks(arr, rows, bar):
+            bad.array = name
+            if name.startswith("data/"):
+                bad.episodes = episodes_of_rows(store.episode_ends, bad.rows)
+            elif name != EPISODE_ENDS:
+                bad.episodes = list(range(bad.rows[0], min(bad.rows[1], n_eps)))
+            report.corrupted_chunks.append(bad)
+            report.errors.append(bad.describe())
+    bar.close()
+    if report.corrupted_chunks:
+        hit = sorted({e for b in report.corrupted_chunks for e in b.episodes})
+        report.notes.append(
+            f"--deep: {len(report.corrupted_chunks)} damaged chunk(s) touch {len(hit)} of "
+            f"{n_eps} episodes; restore the files from a copy, or rebuild the dataset without "
+            f"those episodes"
+        )
+
+
 def validate_store(
-    path: str | Path, *, images: bool = True, progress: bool = False
+    path: str | Path, *, images: bool = True, deep: bool = False, progress: bool = False
 ) -> ValidationReport:
-    """Validate a store; `images=False` skips the per-pixel checks."""
+    """Validate a store; `images=False` skips the per-pixel checks, `deep=True` also reads
+    every chunk of every array (checksums, decoding)."""
     report = ValidationReport(path=str(path))
     try:
         store = DatasetStore(path)
@@ -245,10 +301,16 @@ def validate_store(
             return report
         _check_structure(store, report)
         _check_commits(store, report)
-        _check_episode_meta(store, report)
-        if not any(e.startswith("data/") and "missing" in e for e in report.errors):
-            _check_values(store, report, images, progress)
-            _check_stats(store, report)
+        if deep:
+            _check_chunks(store, report, progress)
+        # The checks that read would only stop at the first damaged chunk the deep scan listed.
+        if not report.corrupted_chunks:
+            _check_episode_meta(store, report)
+            if not any(e.startswith("data/") and "missing" in e for e in report.errors):
+                _check_values(store, report, images, progress)
+                _check_stats(store, report)
+    except CorruptChunkError as exc:
+        report.errors.append(str(exc))
     except Exception as exc:  # a damaged store can fail in many ways; report, never crash
         report.errors.append(f"{path}: could not be read: {type(exc).__name__}: {exc}")
     report.summary = {

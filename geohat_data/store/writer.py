@@ -8,32 +8,44 @@ is all-or-nothing; a crash can only stop the sequence between two writes):
   4. the statistics snapshot in the root attributes (a cache, recomputed on open if stale).
 On open, everything past the committed prefix is trimmed, so a store interrupted at any point
 holds exactly the episodes whose step 3 finished.
+
+Creation is atomic: the empty store is built in a temporary sibling (`.<name>.creating-*`) and
+renamed into place, so a path holds either no store or a complete empty one. Temporary siblings
+a killed writer left are removed by the next writer (it holds the lock, so nobody else is
+building them), and so is a root group without `data/` left by writers from before.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import signal
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from geohat_data import __version__
 from geohat_data.config import validate_against
 from geohat_data.embodiment import Embodiment
 from geohat_data.episode import Episode
 from geohat_data.store.chunks import ChunkEncoder, write_rows
+from geohat_data.store.integrity import is_interrupted_creation, missing_nodes
 from geohat_data.store.layout import (
     DEFAULT_LAYOUT,
     ArraySpec,
     array_specs,
     fixed_scale_limits,
+    has_checksum,
     load_layout,
     zarr_codecs,
 )
-from geohat_data.store.lock import StoreLock
+from geohat_data.store.lock import LEGACY_LOCK_NAME, StoreLock
 from geohat_data.store.reader import (
     EPISODE_ENDS,
     EPISODE_META,
@@ -48,6 +60,30 @@ from geohat_data.store.stats import POINTMAP_HIST_BINS, dataset_stats, pointmap_
 POINTMAP_SCALE = 0.2
 MAX_DEPTH_M = 3.0
 _META_CHUNK = 64
+# Test hook: `GEOHAT_KILL_AT=<step>[@<n>]` makes the writer SIGKILL itself at the n-th (default
+# first) pass of a named step of creation or of the commit protocol (see `_failpoint` calls), so
+# tests can stop it deterministically in every window.
+KILL_AT_ENV = "GEOHAT_KILL_AT"
+_failpoint_passes: dict[str, int] = {}
+
+
+def _failpoint(step: str) -> None:
+    spec = os.environ.get(KILL_AT_ENV)
+    if not spec:
+        return
+    name, _, nth = spec.partition("@")
+    if name != step:
+        return
+    _failpoint_passes[step] = _failpoint_passes.get(step, 0) + 1
+    if _failpoint_passes[step] == int(nth or 1):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def store_exists(path: str | Path) -> bool:
+    """True when `path` holds a created store (one an EpisodeWriter opens and appends to); False
+    for nothing, or for what an interrupted creation left (the writer rebuilds that)."""
+    path = Path(path)
+    return (path / "zarr.json").is_file() and not is_interrupted_creation(path)
 
 
 class EpisodeWriter:
@@ -73,14 +109,15 @@ class EpisodeWriter:
         self.path = Path(path)
         self._lock = StoreLock(self.path).acquire()
         try:
-            if (self.path / "zarr.json").is_file():
+            self._remove_leftovers()
+            if store_exists(self.path):
                 self._open_existing(embodiment, cameras, task)
             else:
                 if embodiment is None or cameras is None or task is None or source is None:
                     raise StoreError(
                         f"{self.path}: creating a store needs embodiment, cameras, task and source"
                     )
-                self._create(
+                self._create_atomically(
                     embodiment,
                     cameras,
                     task,
@@ -96,8 +133,50 @@ class EpisodeWriter:
             raise
 
     # ----------------------------------------------------------------- creation / recovery
+    def _siblings(self, kind: str) -> list[Path]:
+        return list(self.path.absolute().parent.glob(f".{self.path.name}.{kind}-*"))
+
+    def _remove_leftovers(self) -> None:
+        """Temporary siblings of killed writers (safe: this writer holds the lock) and the lock
+        file earlier writers kept inside the store."""
+        for stale in self._siblings("creating") + self._siblings("replaced"):
+            shutil.rmtree(stale, ignore_errors=True)
+        if self.path.is_dir():
+            (self.path / LEGACY_LOCK_NAME).unlink(missing_ok=True)
+
+    def _create_atomically(self, *args: Any) -> None:
+        """Build the empty store in a temporary sibling, then rename it into place. An existing
+        path must be an empty folder or an interrupted creation (moved aside, then deleted)."""
+        reusable = self.path.is_dir() and (
+            not any(self.path.iterdir()) or is_interrupted_creation(self.path)
+        )
+        if self.path.exists() and not reusable:
+            what = "a file" if not self.path.is_dir() else "a folder that is not a geohat store"
+            raise StoreError(
+                f"{self.path}: exists and is {what}; choose another output path or remove it"
+            )
+        parent = self.path.absolute().parent
+        tmp = parent / f".{self.path.name}.creating-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        try:
+            self._create(tmp, *args)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        if self.path.exists():
+            # Renamed aside first: a kill while deleting it must not leave half a store here.
+            aside = parent / f".{self.path.name}.replaced-{uuid.uuid4().hex[:8]}"
+            os.rename(self.path, aside)
+            _failpoint("create:moved-aside")
+            os.rename(tmp, self.path)
+            shutil.rmtree(aside, ignore_errors=True)
+        else:
+            os.rename(tmp, self.path)
+        _failpoint("create:renamed")
+
     def _create(
         self,
+        where: Path,
         embodiment: Embodiment,
         cameras: dict[str, dict[str, Any]],
         task: str,
@@ -112,8 +191,8 @@ class EpisodeWriter:
             layout = layout_name
         else:
             layout = load_layout(layout_name)
-        # "a", not "w": "w" would wipe the directory, lock file included (no zarr.json is here).
-        root = zarr.open_group(str(self.path), mode="a", zarr_format=3)
+        _failpoint("create:folder")
+        root = zarr.open_group(str(where), mode="w", zarr_format=3)
         root.attrs.update(
             {
                 **attrs,
@@ -147,19 +226,33 @@ class EpisodeWriter:
                 },
             }
         )
+        _failpoint("create:root")
+        checksum = has_checksum(layout)
         data = root.create_group("data")
         for spec in array_specs(
             layout, cameras, embodiment.state_dim, embodiment.action_dim
         ).values():
-            self._create_array(data, spec, layout["codecs"][spec.codec])
+            self._create_array(data, spec, layout["codecs"][spec.codec], checksum)
+        _failpoint("create:data")
+        # Metadata arrays keep zarr's default compression; a checksummed layout adds crc32c.
+        meta_codecs = {"compressors": [ZstdCodec(level=0), Crc32cCodec()]} if checksum else {}
         meta = root.create_group("meta")
-        meta.create_array("episode_ends", shape=(0,), chunks=(1024,), dtype="int64", fill_value=0)
-        meta.create_array("episodes", shape=(0,), chunks=(_META_CHUNK,), dtype=str)
+        meta.create_array(
+            "episode_ends", shape=(0,), chunks=(1024,), dtype="int64", fill_value=0, **meta_codecs
+        )
+        meta.create_array("episodes", shape=(0,), chunks=(_META_CHUNK,), dtype=str, **meta_codecs)
         for cam in cameras:
             g = meta.require_group(f"pointmap_acc/{cam}")
-            g.create_array("count", shape=(0,), chunks=(1024,), dtype="int64", fill_value=0)
             g.create_array(
-                "moments", shape=(0, 3, 4), chunks=(256, 3, 4), dtype="float64", fill_value=0
+                "count", shape=(0,), chunks=(1024,), dtype="int64", fill_value=0, **meta_codecs
+            )
+            g.create_array(
+                "moments",
+                shape=(0, 3, 4),
+                chunks=(256, 3, 4),
+                dtype="float64",
+                fill_value=0,
+                **meta_codecs,
             )
             g.create_array(
                 "hist",
@@ -167,10 +260,27 @@ class EpisodeWriter:
                 chunks=(16, 3, POINTMAP_HIST_BINS),
                 dtype="int32",
                 fill_value=0,
+                **meta_codecs,
             )
+        empty_acc = {
+            "count": np.zeros((0,), np.int64),
+            "moments": np.zeros((0, 3, 4)),
+            "hist": np.zeros((0, 3, POINTMAP_HIST_BINS), np.int32),
+        }
+        root.attrs["stats"] = dataset_stats(
+            np.zeros((0, embodiment.state_dim), np.float32),
+            np.zeros((0, embodiment.action_dim), np.float32),
+            {cam: empty_acc for cam in cameras},
+            0,
+        )
+        _failpoint("create:meta")
+        if missing_nodes(where):  # the definition of a created store (integrity.CREATED_NODES)
+            raise StoreError(f"{where}: creation left out {missing_nodes(where)}")
 
     @staticmethod
-    def _create_array(group: zarr.Group, spec: ArraySpec, codec: dict[str, Any]) -> None:
+    def _create_array(
+        group: zarr.Group, spec: ArraySpec, codec: dict[str, Any], checksum: bool
+    ) -> None:
         chunks = (spec.chunk_steps, *spec.step_shape)
         shards = (spec.shard_steps, *spec.step_shape) if spec.shard_steps else None
         parent, _, name = spec.key.rpartition("/")
@@ -182,7 +292,7 @@ class EpisodeWriter:
             shards=shards,
             dtype=spec.dtype,
             fill_value=False if spec.dtype == "bool" else 0,
-            **zarr_codecs(codec, spec),
+            **zarr_codecs(codec, spec, checksum),
         )
 
     def _open_existing(
@@ -355,6 +465,7 @@ class EpisodeWriter:
                 if enc is not None:
                     enc.forget()
             raise
+        _failpoint("append:data")
         # 2. per-episode metadata
         index = self.num_episodes
         meta = {**episode.meta, "index": index, "length": length, "start": start}
@@ -365,9 +476,12 @@ class EpisodeWriter:
                 target = self._acc_arrays[cam][name]
                 target.resize((index + 1, *target.shape[1:]))
                 target[index] = acc[name]
+        _failpoint("append:meta")
         # 3. commit
         self._ends_arr.resize((index + 1,))
+        _failpoint("append:resized-ends")
         self._ends_arr[index] = stop
+        _failpoint("append:committed")
         # in-memory bookkeeping, then 4. the statistics snapshot
         self._ends = np.append(self._ends, stop)
         self._state = np.concatenate([self._state, columns["state"]])

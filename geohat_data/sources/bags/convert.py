@@ -183,7 +183,9 @@ def _existing_segments(meta: Iterable[dict[str, Any]]) -> dict[str, tuple[set[in
 def _default_task(out: Path, paths: list[str | Path], bag_map: BagMap) -> str:
     """The existing dataset's task when appending, else the one input folder's name, else the
     map's name."""
-    if (out / "zarr.json").is_file():
+    from geohat_data.store.writer import store_exists
+
+    if store_exists(out):
         from geohat_data.store.reader import open_store
 
         return str(open_store(out).attrs.get("task"))
@@ -230,12 +232,12 @@ class _Sink:
     one, and counts every result in the report."""
 
     def __init__(self, out: Path, bag_map: BagMap, task: str, report: BagConvertReport) -> None:
-        from geohat_data.store.writer import EpisodeWriter
+        from geohat_data.store.writer import EpisodeWriter, store_exists
 
         self.out, self.map, self.task, self.report = out, bag_map, task, report
         self.writer: EpisodeWriter | None = None
         self.done: dict[str, tuple[set[int], int]] = {}
-        if (out / "zarr.json").is_file():
+        if store_exists(out):
             self.writer = EpisodeWriter(
                 out, embodiment=bag_map.embodiment, cameras=bag_map.camera_sizes(), task=task
             )
