@@ -262,3 +262,28 @@ def test_rgbd_observations() -> None:
         assert set(obs["extra"]) == set(EXTRA_SHAPES)
     finally:
         env.close()
+
+
+def test_envs_start_quiet_on_a_machine_without_cuda(capfd: pytest.CaptureFixture[str]) -> None:
+    """ManiSkill's default render device is sapien_cuda; without CUDA it warns at every env
+    start and falls back. The project's env factory asks for the machine's device instead."""
+    from types import SimpleNamespace
+
+    from geohat_data.sim.runtime import make_gym_env, with_render_backend
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the GPU renderer is the right default")
+    assert with_render_backend({})["render_backend"] == "cpu"
+    assert with_render_backend({"render_backend": "none"})["render_backend"] == "none"
+    spec = SimpleNamespace(
+        env_id=BUILTIN_ENV_IDS["pick"], env_kwargs={"obs_mode": "rgbd"}, setup_modules=()
+    )
+    capfd.readouterr()
+    env = make_gym_env(spec)
+    try:
+        obs, _ = env.reset(seed=0)
+        assert obs["sensor_data"]["fetch_head"]["rgb"].shape == (1, 128, 128, 3)
+    finally:
+        env.close()
+    err = capfd.readouterr().err
+    assert "sapien_cuda" not in err and "CUDA device was not found" not in err, err
