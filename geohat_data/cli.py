@@ -6,11 +6,12 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import click
 
 from geohat_data import __version__
-from geohat_data.cli_options import mshab_run_options, sim_scene_options
+from geohat_data.cli_options import mshab_run_options, ray_options, sim_scene_options
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -134,6 +135,7 @@ def validate(path: Path, as_json: bool, no_images: bool, deep: bool) -> None:
     help="ROS bags: identify recordings by a hash of every byte (default: a sampled hash).",
 )
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@ray_options()
 def convert(
     inputs: tuple[Path, ...],
     out: Path,
@@ -148,11 +150,13 @@ def convert(
     workers: int | None,
     full_hash: bool,
     no_progress: bool,
+    ray_opts: Any,
 ) -> None:
     """Convert recordings into a dataset. INPUTS: ManiSkill RecordEpisode / MS-HAB .h5 files
     (each with its .json sidecar beside it), or ROS bags: folders of recordings (one per
     episode), ROS1 .bag files, ROS2 bag folders, .db3 or .mcap files. Bags are aligned on the
     embodiment's control grid by the topic map (`inspect-bag` lists a bag's topics)."""
+    from geohat_data.cluster import RayUnavailableError
     from geohat_data.config import ConfigError
     from geohat_data.sources.bags import BagConvertError
     from geohat_data.sources.recordings import convert_recordings
@@ -184,9 +188,17 @@ def convert(
             workers=workers,
             full_hash=full_hash,
             progress=not no_progress,
+            ray=ray_opts,
             **h5_options,
         )
-    except (BagConvertError, ConfigError, StoreError, StoreLockedError, ValueError) as exc:
+    except (
+        BagConvertError,
+        ConfigError,
+        StoreError,
+        StoreLockedError,
+        ValueError,
+        RayUnavailableError,
+    ) as exc:
         _fail(str(exc))
     failed = 0
     for result in results:
@@ -362,6 +374,7 @@ def tasks(as_json: bool) -> None:
     help="Type of --expert-checkpoint (default: the task's expert type).",
 )
 @mshab_run_options()
+@ray_options()
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def collect(
     task_name: str,
@@ -381,6 +394,7 @@ def collect(
     split: str | None,
     allow_uneven_scenes: bool,
     check: bool,
+    ray_opts: Any,
     no_progress: bool,
 ) -> None:
     """Roll out the task's expert, keep successful episodes truncated at their first success, and
@@ -437,6 +451,8 @@ def collect(
             ready = ready and plan.ok
         sys.exit(0 if ready else 2)
 
+    if ray_opts is not None and len(jobs) > 1 and shard == 0 and num_shards == 1:
+        _collect_pool_on_ray(jobs, ray_opts, episodes, workers, num_envs, max_attempts, no_progress)
     failed = 0
     for job in jobs:
         try:
@@ -452,6 +468,7 @@ def collect(
                 max_attempts=max_attempts,
                 allow_uneven_scenes=allow_uneven_scenes,
                 progress=not no_progress,
+                ray=ray_opts,
             )
         except KeyboardInterrupt:
             click.echo(
@@ -471,6 +488,46 @@ def collect(
         for warning in report.warnings:
             click.echo(f"warning: {job.task.name}: {warning}", err=True)
         click.echo(report.summary())
+    sys.exit(1 if failed else 0)
+
+
+def _collect_pool_on_ray(
+    jobs: list,
+    ray_opts: Any,
+    episodes: int | None,
+    workers: int | None,
+    num_envs: int | None,
+    max_attempts: int | None,
+    no_progress: bool,
+) -> None:
+    """collect of a pool with --ray: every task at once, one store each; exits."""
+    from geohat_data.sim.collector import collect_pool_on_ray
+
+    click.echo(f"{len(jobs)} tasks at once on Ray: " + ", ".join(j.task.name for j in jobs))
+    try:
+        outcomes = collect_pool_on_ray(
+            jobs,
+            ray_opts,
+            episodes=episodes,
+            workers=workers,
+            num_envs=num_envs,
+            max_attempts=max_attempts,
+            progress=not no_progress,
+        )
+    except KeyboardInterrupt:
+        click.echo(
+            "\ninterrupted: every store holds only whole episodes; rerun to resume", err=True
+        )
+        sys.exit(130)
+    failed = 0
+    for job, outcome in zip(jobs, outcomes, strict=True):
+        if isinstance(outcome, BaseException):
+            click.echo(f"error: {job.task.name}: {outcome}", err=True)
+            failed += 1
+            continue
+        for warning in outcome.warnings:
+            click.echo(f"warning: {job.task.name}: {warning}", err=True)
+        click.echo(outcome.summary())
     sys.exit(1 if failed else 0)
 
 

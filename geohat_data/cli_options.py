@@ -68,6 +68,46 @@ def mshab_run_options() -> Callable[[Any], Any]:
     )
 
 
+def ray_options() -> Callable[[Any], Any]:
+    """--ray, --ray-address: run the workers on Ray (`collect`, `convert`, `evaluate`); the
+    function gets `ray_opts`, a `cluster.RayOptions` or None."""
+
+    def to_options(ctx: click.Context, _param: Any, value: Any) -> Any:
+        use = ctx.params.pop("use_ray", False)
+        if not use and value is None:
+            return None
+        from geohat_data.cluster import RayOptions, RayUnavailableError, require_ray
+
+        try:
+            require_ray()
+        except RayUnavailableError as exc:
+            raise click.UsageError(str(exc)) from None
+        return RayOptions(address=value)
+
+    return _stack(
+        [
+            click.option(
+                "--ray",
+                "use_ray",
+                is_flag=True,
+                is_eager=True,
+                help="Run the workers on Ray: a cluster at --ray-address or $RAY_ADDRESS, else a "
+                "Ray instance started here (needs the [ray] extra). Everything is written "
+                "here, by this process.",
+            ),
+            click.option(
+                "--ray-address",
+                "ray_opts",
+                default=None,
+                metavar="ADDR",
+                callback=to_options,
+                help="Ray cluster to use (implies --ray), e.g. auto, 10.0.0.1:6379 or "
+                "ray://head:10001.",
+            ),
+        ]
+    )
+
+
 def _stack(options: list[Callable[[Any], Any]]) -> Callable[[Any], Any]:
     """One decorator applying `options` in order (the first is the first in --help)."""
 

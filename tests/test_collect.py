@@ -283,3 +283,27 @@ def test_sb3_expert_failures_are_dropped_and_counted(tmp_path: Path) -> None:
     assert record["expert_description"]["algo"] == "ppo"
     assert "expert success rate 0.0 %" in result.stdout
     assert json.loads(model.with_suffix(".json").read_text())["algo"] == "ppo"
+
+
+def test_commit_queue_is_bounded_so_episodes_never_pile_up() -> None:
+    """A writer slower than the rollouts makes the producer wait at `max_pending` jobs."""
+    import threading
+
+    from geohat_data.sim.collector import _CommitThread
+
+    release, committed = threading.Event(), []
+
+    def commit(job: int) -> None:
+        release.wait(timeout=30)
+        committed.append(job)
+
+    committer = _CommitThread(commit, max_pending=2)
+    producer = threading.Thread(target=lambda: [committer.put(i) for i in range(6)])
+    producer.start()
+    producer.join(timeout=1.0)
+    # One job in commit, two waiting: the fourth put blocks.
+    assert producer.is_alive() and committed == []
+    release.set()
+    producer.join(timeout=30)
+    committer.close()
+    assert committed == list(range(6))

@@ -114,6 +114,7 @@ def test_families_and_counts() -> None:
         "builtin": 4,
     }
     assert sorted(load_pools()) == [
+        "builtin_drawer",
         "prepare_groceries_pick_all",
         "prepare_groceries_place_all",
         "tidy_house_pick_all",
@@ -186,7 +187,8 @@ def test_scene_targets_and_pools(scene: str) -> None:
 def test_pools_reference_existing_tasks() -> None:
     catalog = load_catalog()
     for pool in catalog.pools.values():
-        assert len(pool.members) == 9
+        # MS-HAB's pools: its nine objects; the built-in drawer pool: open and close.
+        assert len(pool.members) == (2 if pool.family == "builtin" else 9)
         assert all(m in catalog.tasks for m in pool.members)
         assert len({catalog.tasks[m].state_dim for m in pool.members}) == 1
 

@@ -271,3 +271,45 @@ def test_train_command(store: Path, tmp_path: Path) -> None:
         ["--dataset", str(store), "--config", "no_such_config", "--out", str(tmp_path / "x")],
     )
     assert bad.exit_code == 2 and "no_such_config" in bad.output
+
+
+def test_num_nodes_is_lightnings_multi_node_training(store: Path, tmp_path: Path) -> None:
+    """`--num-nodes 2`: two processes standing in for two machines (NODE_RANK, MASTER_ADDR and
+    MASTER_PORT, as torchrun or SLURM set them) train one run together with DDP on CPU."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "geohat_data.cli", "train", "--dataset", str(store),
+        "--config", CONFIG, "--out", str(out), "--max-steps", "2", "--batch-size", "4",
+        "--num-workers", "0", "--no-progress", "--accelerator", "cpu", "--devices", "1",
+        "--strategy", "ddp", "--num-nodes", "2",
+    ]  # fmt: skip
+    repo = str(Path(__file__).resolve().parent.parent)
+    procs = [
+        subprocess.Popen(
+            cmd,
+            env=dict(
+                os.environ,
+                PYTHONPATH=repo,
+                NODE_RANK=str(rank),
+                MASTER_ADDR="127.0.0.1",
+                MASTER_PORT=str(port),
+                OMP_NUM_THREADS="1",
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for rank in (0, 1)
+    ]
+    outputs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
+    assert "2 device(s)" in outputs[0], outputs[0][-2000:]
+    assert (out / "checkpoints" / "last.ckpt").is_file()

@@ -24,10 +24,8 @@ dims zeroed where the task says so (MS-HAB's FetchActionWrapper).
 from __future__ import annotations
 
 import importlib
-import os
 import queue
 import time
-import traceback
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,7 +40,6 @@ from geohat_data.sim.recorder import FrameRecorder
 from geohat_data.sim.rollout import Slot, run_episodes
 from geohat_data.sim.runtime import (
     env_count,
-    limit_worker_threads,
     make_env,
     num_envs_of,
     plan_env_batching,
@@ -377,30 +374,46 @@ def run_rollouts(
     )
 
 
-# ------------------------------------------------------------------------ worker processes
-def _worker_main(spec: RolloutSpec, exclude: list[Any], tasks: Any, results: Any) -> None:
-    try:
-        limit_worker_threads()
+# ------------------------------------------------------------------------ worker sessions
+class CollectSession:
+    """What one worker keeps for a whole collection (a spawned process or a Ray actor): the
+    env, the expert and the episode planner. A job is a seed, or a block of seeds for a
+    batched env; its messages are one ("result", RolloutResult) per seed."""
+
+    def __init__(self, spec: RolloutSpec, exclude: list[Any], num_envs: int = 1) -> None:
         from geohat_data.sim.experts import make_expert
 
-        env = make_env(spec)
-        expert = make_expert(spec.expert, device=str(env.unwrapped.device))
-        results.put(("ready", os.getpid(), expert.describe()))
-        control_hz = getattr(env.unwrapped, "control_freq", None)
+        self.spec = spec
+        self.env = make_env(spec, num_envs)
+        # The expert runs where the sim's tensors are (the GPU for the GPU sim).
+        self.expert = make_expert(spec.expert, device=str(self.env.unwrapped.device))
+        self.planner = make_planner(spec, exclude)
+        self.control_hz = getattr(self.env.unwrapped, "control_freq", None)
 
-        def next_seed() -> int | None:
-            return tasks.get()
+    def ready(self) -> dict[str, Any]:
+        return self.expert.describe()
+
+    def run(self, job: int | list[int]) -> list[tuple[str, RolloutResult]]:
+        todo = [job] if isinstance(job, int) else list(job)
+        out: list[tuple[str, RolloutResult]] = []
 
         def emit(result: RolloutResult) -> None:
             if result.episode is not None:
-                result.episode.meta["control_freq_hz"] = control_hz
-            results.put(("result", os.getpid(), result))
+                result.episode.meta["control_freq_hz"] = self.control_hz
+            out.append(("result", result))
 
-        run_rollouts(env, expert, spec, next_seed, emit, make_planner(spec, exclude))
-        env.close()
-        results.put(("exit", os.getpid(), None))
-    except BaseException:  # report everything, even KeyboardInterrupt, then die
-        results.put(("error", os.getpid(), traceback.format_exc()))
+        run_rollouts(
+            self.env,
+            self.expert,
+            self.spec,
+            lambda: todo.pop(0) if todo else None,
+            emit,
+            self.planner,
+        )
+        return out
+
+    def close(self) -> None:
+        self.env.close()
 
 
 # --------------------------------------------------------------------------------- collect
@@ -423,6 +436,8 @@ class CollectReport:
     # Committed episodes per scene (MS-HAB build config name), the whole store.
     episodes_per_scene: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    # Ray runs: actors alive per host, as last reported.
+    workers_alive: dict[str, int] = field(default_factory=dict)
 
     @property
     def success_rate(self) -> float | None:
@@ -452,13 +467,15 @@ class CollectReport:
 
 class _CommitThread:
     """Runs `commit(job)` for each `put(job)` in order on one background thread. An error there
-    is raised in the caller at the next `put` or at `close`, which waits for every job."""
+    is raised in the caller at the next `put` or at `close`, which waits for every job. At most
+    `max_pending` jobs wait: a writer slower than the rollouts makes `put` block, so finished
+    episodes never pile up in memory (the workers wait instead)."""
 
-    def __init__(self, commit: Callable[[Any], None]) -> None:
+    def __init__(self, commit: Callable[[Any], None], max_pending: int = 8) -> None:
         import threading
 
         self._commit = commit
-        self._jobs: queue.Queue[Any] = queue.Queue()
+        self._jobs: queue.Queue[Any] = queue.Queue(maxsize=max_pending)
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="episode-commit", daemon=True)
         self._thread.start()
@@ -598,13 +615,19 @@ def collect(
     max_attempts: int | None = None,
     allow_uneven_scenes: bool = False,
     progress: bool = True,
+    ray: Any = None,
+    progress_position: int | None = None,
+    stop: Any = None,
 ) -> CollectReport:
     """Collect until `out` holds `episodes` successful episodes of `spec.task`.
 
     `workers` / `num_envs` are laid out by `runtime.plan_env_batching` (GPU sim: one batch in
     this process; CPU sim: one env per spawned worker). MS-HAB batches default to a multiple
     of the task plan's scene count and refuse an uneven one unless `allow_uneven_scenes`.
-    Resumes an existing store."""
+    `ray` (a `cluster.RayOptions`) runs the envs in Ray actors instead (`cluster.plan_ray_batching`):
+    same seeds, same episodes, written here. Resumes an existing store. `progress_position`:
+    the progress bar's line (one per task when a pool runs concurrently); `stop` (a
+    threading.Event): once set, no new attempt starts and the episodes in flight are committed."""
     from tqdm import tqdm
 
     from geohat_data.store.writer import EpisodeWriter
@@ -612,7 +635,13 @@ def collect(
     if not 0 <= shard < num_shards:
         raise ValueError(f"--shard {shard} must be in 0..{num_shards - 1}")
     report = CollectReport(path=str(out), wanted=episodes)
-    batch = _batch_for(spec, workers, num_envs, allow_uneven_scenes, report)
+    if ray is not None:
+        from geohat_data.cluster import plan_ray_batching
+
+        batch, ray = plan_ray_batching(spec, workers, num_envs, ray)
+        report.layout = batch.describe()
+    else:
+        batch = _batch_for(spec, workers, num_envs, allow_uneven_scenes, report)
     camera_sizes = {name: {"height": 128, "width": 128} for name in spec.cameras.values()}
     record = {
         "task": spec.task,
@@ -639,6 +668,8 @@ def collect(
             unit="ep",
             disable=not progress,
             dynamic_ncols=True,
+            position=progress_position,
+            leave=True,
         )
 
         def account(result: RolloutResult) -> None:
@@ -678,13 +709,17 @@ def collect(
             )
             attempts = snapshot["attempts"] - ledger.start["attempts"]
             failures = snapshot["failures"] - ledger.start["failures"]
+            nodes = {"actors": _format_hosts(report.workers_alive)} if report.workers_alive else {}
             bar.set_postfix(
                 attempts=attempts,
                 success=f"{100 * (attempts - failures) / max(attempts, 1):.0f}%",
                 steps_s=f"{report.env_steps / max(time.perf_counter() - t_start, 1e-9):.1f}",
+                **nodes,
             )
 
         def want_more() -> bool:
+            if stop is not None and stop.is_set():
+                return False
             return report.accepted < episodes and (
                 max_attempts is None or report.attempts < max_attempts
             )
@@ -695,13 +730,13 @@ def collect(
         try:
             if report.committed >= episodes:
                 pass
-            elif batch.in_process:
+            elif batch.in_process and ray is None:
                 report.expert = _collect_in_process(
                     spec, batch.num_envs, seeds, account, want_more, report, exclude
                 )
             else:
                 report.expert = _collect_with_workers(
-                    spec, batch.workers, seeds, account, want_more, report, exclude
+                    spec, batch, seeds, account, want_more, report, exclude, ray
                 )
         finally:
             # Finished episodes are committed even on Ctrl-C; only a kill loses them (they were
@@ -746,12 +781,9 @@ def _collect_in_process(
     report: CollectReport,
     exclude: list[Any],
 ) -> dict[str, Any]:
-    from geohat_data.sim.experts import make_expert
-
-    env = make_env(spec, num_envs)
-    # The expert runs where the sim's tensors are (the GPU for the GPU sim).
-    expert = make_expert(spec.expert, device=str(env.unwrapped.device))
-    report.expert = expert.describe()
+    """One (batched) env in this process; a freed env slot takes the next seed at once."""
+    session = CollectSession(spec, exclude, num_envs)
+    report.expert = session.ready()
     in_flight = 0
 
     def next_seed() -> int | None:
@@ -766,44 +798,126 @@ def _collect_in_process(
         nonlocal in_flight
         in_flight -= 1
         if result.episode is not None:
-            result.episode.meta["control_freq_hz"] = getattr(env.unwrapped, "control_freq", None)
+            result.episode.meta["control_freq_hz"] = session.control_hz
         handle(result)
 
     try:
-        run_rollouts(env, expert, spec, next_seed, on_result, make_planner(spec, exclude))
+        run_rollouts(session.env, session.expert, spec, next_seed, on_result, session.planner)
     finally:
-        env.close()
+        session.close()
     return report.expert
 
 
 def _collect_with_workers(
     spec: RolloutSpec,
-    workers: int,
+    batch: Any,
     seeds: Iterator[int],
     handle: Callable[[RolloutResult], None],
     want_more: Callable[[], bool],
     report: CollectReport,
     exclude: list[Any],
+    ray: Any = None,
 ) -> dict[str, Any]:
+    """Worker sessions (local processes, or Ray actors with `ray`), a seed per job, or a block
+    of `batch.num_envs` seeds for a batched actor."""
     in_flight = 0
 
-    def next_job() -> int | None:
+    def next_job() -> int | list[int] | None:
         nonlocal in_flight
+        block: list[int] = []
         # At most as many attempts in flight as could still be needed.
-        if want_more() and in_flight < report.wanted - report.accepted:
+        while (
+            len(block) < batch.num_envs
+            and want_more()
+            and in_flight < report.wanted - report.accepted
+        ):
             in_flight += 1
-            return next(seeds)
-        return None
+            block.append(next(seeds))
+        if not block:
+            return None
+        return block[0] if batch.num_envs == 1 else block
 
     for kind, payload in run_worker_pool(
-        _worker_main, (spec, exclude), workers, next_job, "collection"
+        CollectSession,
+        (spec, exclude, batch.num_envs),
+        batch.workers,
+        next_job,
+        "collection",
+        ray=ray,
     ):
         if kind == "ready":
             report.expert = payload
         elif kind == "result":
             in_flight -= 1
             handle(payload)
+        elif kind == "workers":
+            report.workers_alive = payload
+        elif kind == "lost":
+            report.warnings.append(f"a worker died; its job {payload['job']} ran again elsewhere")
     return report.expert
+
+
+def _format_hosts(alive: dict[str, int]) -> str:
+    """{host: actors} as "host1:2,host2:1" for the progress bar."""
+    return ",".join(f"{host}:{n}" for host, n in sorted(alive.items()))
+
+
+def collect_pool_on_ray(
+    jobs: list[CollectJob],
+    ray: Any,
+    *,
+    episodes: int | None = None,
+    workers: int | None = None,
+    num_envs: int | None = None,
+    progress: bool = True,
+    **collect_kwargs: Any,
+) -> list[CollectReport | BaseException]:
+    """The tasks of a pool at once on Ray, one store each: the cluster's actor slots are split
+    among the tasks (`workers` per task when given), each task's progress on its own line of one
+    display. Returns each task's report, or the exception that stopped it (the other tasks go
+    on). Ctrl-C: no new attempts start, the episodes in flight are committed, then
+    KeyboardInterrupt is raised."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from geohat_data.cluster import plan_ray_batching
+
+    slots, _ = plan_ray_batching(jobs[0].spec, None, num_envs, ray)
+    share = workers or max(1, slots.workers // len(jobs))
+    stop = threading.Event()
+
+    def run(index: int) -> CollectReport | BaseException:
+        job = jobs[index]
+        try:
+            return collect(
+                job.spec,
+                job.out,
+                episodes=episodes or job.task.trajectories,
+                workers=share,
+                num_envs=num_envs,
+                seed_start=job.task.seed,
+                progress=progress,
+                progress_position=index,
+                stop=stop,
+                ray=ray,
+                **collect_kwargs,
+            )
+        except Exception as exc:  # noqa: BLE001 - reported per task, the others go on
+            return exc
+
+    # More tasks than room: the extra tasks start as earlier ones finish.
+    pool = ThreadPoolExecutor(max_workers=max(1, min(len(jobs), slots.workers // share or 1)))
+    futures = [pool.submit(run, i) for i in range(len(jobs))]
+    try:
+        return [f.result() for f in futures]
+    except KeyboardInterrupt:
+        stop.set()
+        for f in futures:
+            f.cancel()
+        pool.shutdown(wait=True)
+        raise
+    finally:
+        pool.shutdown(wait=True)
 
 
 # ------------------------------------------------------------------------- planning a run

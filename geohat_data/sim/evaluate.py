@@ -25,9 +25,7 @@ collector); `workers=0` runs in this process over a batch of `num_envs` envs (th
 from __future__ import annotations
 
 import json
-import os
 import time
-import traceback
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -280,28 +278,36 @@ def run_policy_rollouts(
     )
 
 
-def _worker_main(cfg: _RolloutConfig, jobs: Any, results: Any) -> None:
-    try:
-        from geohat_data.sim.runtime import limit_worker_threads, make_env
+class EvalSession:
+    """What one evaluation worker keeps (a spawned process or a Ray actor): its copy of the
+    policy on the CPU and one env. A job is an EvalJob; its messages are ("predict", seconds)
+    per policy call and ("result", EpisodeResult)."""
 
-        limit_worker_threads()
+    def __init__(self, cfg: _RolloutConfig) -> None:
+        from geohat_data.sim.runtime import make_env
         from geohat_data.training.checkpoint import load_policy
 
-        policy = load_policy(cfg.checkpoint, device="cpu", use_ema=cfg.use_ema)
-        env = make_env(cfg.spec)
-        results.put(("ready", os.getpid(), None))
+        self.cfg = cfg
+        self.policy = load_policy(cfg.checkpoint, device="cpu", use_ema=cfg.use_ema)
+        self.env = make_env(cfg.spec)
+
+    def ready(self) -> None:
+        return None
+
+    def run(self, job: EvalJob) -> list[tuple[str, Any]]:
+        todo, out = [job], []
         run_policy_rollouts(
-            env,
-            policy,
-            cfg,
-            jobs.get,
-            lambda r: results.put(("result", os.getpid(), r)),
-            lambda dt: results.put(("predict", os.getpid(), dt)),
+            self.env,
+            self.policy,
+            self.cfg,
+            lambda: todo.pop() if todo else None,
+            lambda r: out.append(("result", r)),
+            lambda dt: out.append(("predict", dt)),
         )
-        env.close()
-        results.put(("exit", os.getpid(), None))
-    except BaseException:  # report everything, even KeyboardInterrupt, then die
-        results.put(("error", os.getpid(), traceback.format_exc()))
+        return out
+
+    def close(self) -> None:
+        self.env.close()
 
 
 def _run_in_process(
@@ -330,16 +336,18 @@ def _run_with_workers(
     todo: list[EvalJob],
     handle: Callable[[EpisodeResult], None],
     on_predict: Callable[[float], None],
+    ray: Any = None,
 ) -> None:
     from geohat_data.sim.runtime import run_worker_pool
 
     pending = list(todo)
     for kind, payload in run_worker_pool(
-        _worker_main,
+        EvalSession,
         (cfg,),
         workers,
         lambda: pending.pop(0) if pending else None,
         "evaluation",
+        ray=ray,
     ):
         if kind == "result":
             handle(payload)
@@ -395,6 +403,7 @@ def evaluate(
     use_ema: bool = True,
     progress: bool = True,
     json_out: str | Path | None = None,
+    ray: Any = None,
 ) -> EvalReport:
     """Evaluate `checkpoint` on `task` (a name from `geohat-data tasks` or a TaskSpec).
 
@@ -419,6 +428,8 @@ def evaluate(
         allow_uneven_scenes: MS-HAB batch sizes that cover the scenes unevenly.
         allow_seen_seeds: evaluate even if a seed was used for a training episode.
         json_out: also write the report as JSON there.
+        ray: a `cluster.RayOptions`: the episodes run in Ray actors (one CPU-sim env each, by
+            default one per CPU of the cluster; the checkpoint path must be readable there).
     """
     from tqdm.auto import tqdm
 
@@ -475,7 +486,17 @@ def evaluate(
         for k, s in enumerate(run)
     ]
 
-    workers, n_envs = _layout(spec_task, spec, backend, workers, num_envs, allow_uneven_scenes)
+    if ray is not None:
+        from geohat_data.cluster import plan_ray_batching
+
+        batch, ray = plan_ray_batching(spec, workers, num_envs, ray)
+        if batch.num_envs > 1:
+            raise ValueError(
+                "evaluate --ray runs the CPU sim, one env per actor (--sim-backend cpu)"
+            )
+        workers, n_envs = max(1, batch.workers), 1
+    else:
+        workers, n_envs = _layout(spec_task, spec, backend, workers, num_envs, allow_uneven_scenes)
     workers = min(workers, len(todo))
     results: list[EpisodeResult] = []
     predict_s: list[float] = []
@@ -497,7 +518,7 @@ def evaluate(
             env_steps = _run_in_process(cfg, policy, n_envs, todo, handle, predict_s.append)
         else:
             del policy  # each worker loads its own copy
-            _run_with_workers(cfg, workers, todo, handle, predict_s.append)
+            _run_with_workers(cfg, workers, todo, handle, predict_s.append, ray)
             env_steps = None
     finally:
         bar.close()

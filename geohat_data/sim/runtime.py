@@ -79,12 +79,18 @@ class BatchPlan:
     backend: str
     workers: int
     num_envs: int
+    # "local" (spawned processes) or "ray" (Ray actors, `cluster.plan_ray_batching`).
+    where: str = "local"
 
     @property
     def in_process(self) -> bool:
         return self.workers == 0
 
     def describe(self) -> str:
+        if self.where == "ray":
+            return (
+                f"{self.workers} Ray actor(s) with {self.num_envs} env(s) each ({self.backend} sim)"
+            )
         if self.in_process:
             return f"{self.num_envs} env(s) batched in this process ({self.backend} sim)"
         return f"{self.workers} worker process(es), one env each ({self.backend} sim)"
@@ -231,22 +237,56 @@ def worker_messages(results: Any, procs: list[Any], what: str) -> Any:
             yield kind, payload
 
 
+def session_worker(session_cls: Any, args: tuple[Any, ...], jobs: Any, results: Any) -> None:
+    """A spawned worker process: one `session_cls(*args)` kept for the whole run, one
+    `session.run(job)` per job until the job None. Reports ("ready", pid, session.ready()),
+    ("done", pid, [the job's messages]) per job, then ("exit", pid, None); or ("error", pid,
+    traceback) on any failure, even KeyboardInterrupt, and dies."""
+    import traceback
+
+    try:
+        limit_worker_threads()
+        session = session_cls(*args)
+        results.put(("ready", os.getpid(), session.ready()))
+        while (job := jobs.get()) is not None:
+            results.put(("done", os.getpid(), session.run(job)))
+        session.close()
+        results.put(("exit", os.getpid(), None))
+    except BaseException:  # noqa: BLE001 - reported to the driver, which raises it
+        results.put(("error", os.getpid(), traceback.format_exc()))
+
+
 def run_worker_pool(
-    target: Any, args: tuple[Any, ...], workers: int, next_job: Any, what: str
+    session_cls: Any,
+    args: tuple[Any, ...],
+    workers: int,
+    next_job: Any,
+    what: str,
+    ray: Any = None,
 ) -> Any:
-    """The local worker pool of `collect` and `evaluate` (the seam a cluster backend replaces):
-    `workers` spawned processes each run `target(*args, jobs, results)`; every worker gets one
-    job to start with and one more for each "result" it reports (`next_job()`, None when there
-    is no more work, which stops that worker), so work goes only to idle workers and none waits
-    for a job that will not come. Yields every (kind, payload) message but "exit"; a worker's
-    error is raised here. Workers left running are stopped on the way out."""
+    """The worker pool of `collect` and `evaluate`: `workers` workers each keep one
+    `session_cls(*args)` (an env and what drives it) alive and run jobs on it
+    (`session.run(job)` returns the job's (kind, payload) messages). Every worker gets a job
+    when it starts and another each time it finishes one (`next_job()`; None: no more work for
+    it now), so work goes only to idle workers. Yields ("ready", session.ready()) per worker
+    and every message of every finished job; a worker's error is raised here.
+
+    Local (default): spawned processes on this machine, stopped on the way out. `ray` (a
+    `cluster.RayOptions`): Ray actors on a local Ray instance or a cluster (`cluster.py`), the
+    jobs of a worker that dies run again on another."""
+    if ray is not None:
+        from geohat_data.cluster import run_actor_pool
+
+        yield from run_actor_pool(session_cls, args, workers, next_job, what, ray)
+        return
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     jobs: Any = ctx.Queue()
     results: Any = ctx.Queue()
     procs = [
-        ctx.Process(target=target, args=(*args, jobs, results), daemon=True) for _ in range(workers)
+        ctx.Process(target=session_worker, args=(session_cls, args, jobs, results), daemon=True)
+        for _ in range(workers)
     ]
     for p in procs:
         p.start()
@@ -254,9 +294,11 @@ def run_worker_pool(
         for _ in procs:
             jobs.put(next_job())
         for kind, payload in worker_messages(results, procs, what):
-            yield kind, payload
-            if kind == "result":
+            if kind == "done":
+                yield from payload
                 jobs.put(next_job())
+            else:
+                yield kind, payload
     finally:
         for _ in procs:
             jobs.put(None)

@@ -62,12 +62,14 @@ def convert_recordings(
     workers: int | None = None,
     full_hash: bool = False,
     progress: bool = True,
+    ray: Any = None,
     **h5_options: Any,
 ) -> list[ConversionResult]:
     """Convert `inputs` into the store `out`. Bags: one call over them all (errors of single
     recordings are in its report; a store or map error raises). h5: one call per file, an error
     of one file recorded in its result and the others still converted. `h5_options` are
-    `maniskill_h5.load_options` overrides (ValueError naming the flag when given for bags)."""
+    `maniskill_h5.load_options` overrides (ValueError naming the flag when given for bags).
+    `ray` (a cluster.RayOptions): decode on Ray (one task per bag recording or h5 block)."""
     paths = [Path(p) for p in inputs]
     given = {k: v for k, v in h5_options.items() if v is not None}
     if recordings_kind(paths) == "bags":
@@ -84,6 +86,7 @@ def convert_recordings(
             workers=workers,
             progress=progress,
             full_hash=full_hash,
+            ray=ray,
         )
         return [ConversionResult(paths, "bags", report)]
     from geohat_data.config import ConfigError
@@ -98,7 +101,15 @@ def convert_recordings(
                 ConversionResult(
                     [path],
                     "h5",
-                    convert_h5(path, out, task=task, config=config, progress=progress, **given),
+                    convert_h5(
+                        path,
+                        out,
+                        task=task,
+                        config=config,
+                        progress=progress,
+                        ray=ray,
+                        **given,
+                    ),
                 )
             )
         except (H5ConvertError, ConfigError, StoreError, StoreLockedError, ValueError) as exc:

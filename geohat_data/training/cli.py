@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from geohat_data.cli_options import mshab_run_options, sim_scene_options
+from geohat_data.cli_options import mshab_run_options, ray_options, sim_scene_options
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -102,6 +102,14 @@ def _devices(value: str) -> int | str:
     help="Lightning strategy (auto: DDP on several devices).",
 )
 @click.option(
+    "--num-nodes",
+    type=int,
+    default=1,
+    show_default=True,
+    help="Machines training together (Lightning's num_nodes): run the same command on each "
+    "node under torchrun or SLURM, which give it its rank and the master address.",
+)
+@click.option(
     "--precision",
     default=None,
     type=click.Choice(["auto", "32", "bf16-mixed", "16-mixed"]),
@@ -134,6 +142,7 @@ def train_cmd(
     devices: str,
     accelerator: str,
     strategy: str,
+    num_nodes: int,
     precision: str | None,
     batch_size: int | None,
     num_workers: int | None,
@@ -159,6 +168,7 @@ def train_cmd(
             devices=_devices(devices),
             accelerator=accelerator,
             strategy=strategy,
+            num_nodes=num_nodes,
             precision=precision,
             overrides=_parse_sets(sets) or None,
             batch_size=batch_size,
@@ -262,6 +272,7 @@ def train_cmd(
     "--allow-seen-seeds", is_flag=True, help="Evaluate even on seeds of training episodes."
 )
 @mshab_run_options()
+@ray_options()
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def evaluate_cmd(
     checkpoint: Path,
@@ -285,6 +296,7 @@ def evaluate_cmd(
     split: str | None,
     allow_uneven_scenes: bool,
     check: bool,
+    ray_opts: object,
     no_progress: bool,
 ) -> None:
     """Roll a trained policy out in TASK's env on unseen seeds (predict 16 actions, execute 8)
@@ -342,13 +354,14 @@ def evaluate_cmd(
             allow_seen_seeds=allow_seen_seeds,
             progress=not no_progress,
             json_out=json_out,
+            ray=ray_opts,
         )
     except KeyboardInterrupt:
         click.echo("\ninterrupted", err=True)
         sys.exit(130)
     except MSHABRequirementsError as exc:
         _fail(str(exc))
-    except (ConfigError, CheckpointError, ValueError) as exc:
+    except (ConfigError, CheckpointError, ValueError, RuntimeError) as exc:
         _fail(str(exc))
     click.echo(report.summary())
     if report.videos:

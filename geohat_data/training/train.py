@@ -224,6 +224,7 @@ def train(
     devices: int | str | Sequence[int] = "auto",
     accelerator: str = "auto",
     strategy: str = "auto",
+    num_nodes: int = 1,
     precision: str | None = None,
     overrides: Mapping[str, Any] | None = None,
     batch_size: int | None = None,
@@ -247,6 +248,8 @@ def train(
             cosine schedule spans them. On resume, training continues up to this step.
         devices, accelerator, strategy: Lightning's (several GPUs: devices=N, strategy "auto"
             picks DDP; each rank takes every world_size-th batch of the shared order).
+        num_nodes: machines training together (Lightning's; start the same command on each
+            with the launcher's environment: torchrun / SLURM set the node rank and address).
         precision: Lightning precision; None uses the config's ('auto': bf16-mixed on GPU,
             fp32 on CPU).
         overrides: dotted config keys, e.g. {"model.geometry.input": "none"}.
@@ -291,7 +294,7 @@ def train(
     for p in paths:
         if not p.exists():
             raise FileNotFoundError(f"{p}: no such dataset")
-    world = _expected_world_size(devices, accelerator)
+    world = _expected_world_size(devices, accelerator) * max(1, int(num_nodes))
     if cache == "auto":
         cache = choose_cache(paths, training.data.cameras, world_size=world)
     dm = GeoHATDataModule.from_config(
@@ -326,6 +329,7 @@ def train(
         accelerator=accelerator,
         devices=devices,
         strategy=strategy,
+        num_nodes=num_nodes,
         precision=prec,
         max_time_s=max_time_s,
         limit_val_batches=limit_val_batches,
@@ -426,6 +430,7 @@ def _make_trainer(
     accelerator: str,
     devices: Any,
     strategy: str,
+    num_nodes: int,
     precision: str,
     max_time_s: float | None,
     limit_val_batches: int | float,
@@ -472,6 +477,7 @@ def _make_trainer(
         accelerator=accelerator,
         devices=devices,
         strategy=strategy,
+        num_nodes=num_nodes,
         precision=precision,
         max_steps=training.max_steps,
         max_epochs=-1,

@@ -58,3 +58,8 @@ tasks:
     subtask: close
     target: drawer
     expert: {type: scripted, name: close_drawer}
+
+pools:
+  - name: builtin_drawer
+    description: "Open and close the drawer: one policy on both tasks' data (one store each)."
+    pool: [builtin_open_drawer, builtin_close_drawer]

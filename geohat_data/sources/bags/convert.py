@@ -104,6 +104,11 @@ def _worker(recording: Recording, spec: dict[str, Any], digest: str) -> Recordin
     return convert_recording(recording, load_bag_map(spec), digest=digest)
 
 
+def _ray_worker(job: tuple[Recording, dict[str, Any], str]) -> RecordingResult:
+    worker_init()
+    return _worker(*job)
+
+
 # ------------------------------------------------------------------------------- the folder
 @dataclass
 class BagConvertReport:
@@ -294,6 +299,7 @@ def convert_bags(
     workers: int | None = None,
     progress: bool = True,
     full_hash: bool = False,
+    ray: Any = None,
 ) -> BagConvertReport:
     """Convert every recording under `inputs` into the dataset at `out_path` (created on the
     first converted episode, or appended to).
@@ -303,7 +309,8 @@ def convert_bags(
     reported (file, topic, reason) and skipped; the others still convert. `workers` spawned
     processes decode and align while this process writes (default: one per core but one, at
     least one, once there are 3 or more recordings to convert; 1: everything in this process,
-    no pool).
+    no pool). `ray` (a cluster.RayOptions): one Ray task per recording instead (the recordings
+    must be at the same paths on every node), written here in input order as locally.
     `task` defaults to the existing dataset's task, else to the input folder's name.
     """
     from tqdm import tqdm
@@ -349,7 +356,13 @@ def convert_bags(
             sink.write(result)
             bar.set_postfix(ok=report.converted, failed=report.failed, refresh=False)
 
-        if in_process:
+        if ray is not None:
+            from geohat_data.cluster import map_ordered
+
+            jobs = [(rec, bag_map.spec, digest) for rec, digest in todo]
+            for result in map_ordered(_ray_worker, jobs, ray):
+                consume(result)
+        elif in_process:
             worker_init()
             for rec, digest in todo:
                 consume(convert_recording(rec, bag_map, digest=digest))

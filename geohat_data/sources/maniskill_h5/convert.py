@@ -49,6 +49,12 @@ class H5ConvertReport:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def add(self, other: H5ConvertReport) -> None:
+        """Count `other`'s trajectories (a block converted elsewhere) into this report."""
+        for name in ("converted", "skipped_failed", "skipped_bad", "steps", "actions_clipped"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        self.skipped.extend(item for item in other.skipped if item["kind"] != "existing")
+
     def summary(self) -> str:
         lines = [
             f"{self.source_file}: {self.converted} of {self.trajectories} trajectories converted "
@@ -129,15 +135,20 @@ class H5EpisodeStream:
                 self.report.record_skip(key, "existing", "already converted into the store")
                 yield key, None
                 continue
-            episode = self._read(key)
-            if episode is not None:
-                self.report.converted += 1
-                self.report.steps += episode.length
-                self.report.actions_clipped += int(episode.meta["actions_clipped"])
+            episode = self.read(key)
             yield key, episode
             # Drop our reference before reading the next trajectory: otherwise two episodes'
             # images and PointMaps are alive at once.
             del episode
+
+    def read(self, key: str) -> Episode | None:
+        """The Episode of trajectory `key`, or None where it is skipped (counted in `report`)."""
+        episode = self._read(key)
+        if episode is not None:
+            self.report.converted += 1
+            self.report.steps += episode.length
+            self.report.actions_clipped += int(episode.meta["actions_clipped"])
+        return episode
 
     def _read(self, key: str) -> Episode | None:
         def skip(kind: str, reason: str) -> None:
@@ -205,13 +216,18 @@ def convert_h5(
     task: str | None = None,
     progress: bool = True,
     config: str | Path | None = None,
+    ray: Any = None,
+    block_trajectories: int = 4,
     **overrides: Any,
 ) -> H5ConvertReport:
     """Convert a recording into the store at `out_path` (created, or appended to).
 
     Appending resumes: trajectories whose (source_digest, trajectory) an episode of the store
     already records are skipped. `task` defaults to the recording's env_id. Keyword overrides
-    replace keys of the conversion config (see `load_options`).
+    replace keys of the conversion config (see `load_options`). `ray` (a cluster.RayOptions):
+    blocks of `block_trajectories` trajectories are read and built as Ray tasks (the file must be
+    at the same path on every node) and written here in file order, so the store equals a local
+    run's.
     """
     from tqdm import tqdm
 
@@ -233,8 +249,13 @@ def convert_h5(
                 if m.get("source") == SOURCE_NAME and m.get("source_digest") == stream.source_digest
             }
             stream.skip(done)
+            episodes = (
+                _trajectories_on_ray(stream, done, ray, block_trajectories)
+                if ray is not None
+                else stream.trajectories()
+            )
             bar = tqdm(
-                stream.trajectories(),
+                episodes,
                 total=len(stream.trajectory_keys),
                 desc=stream.path.name,
                 unit="traj",
@@ -252,3 +273,37 @@ def convert_h5(
                 )
         stream.report.out_path = str(Path(out_path))
         return stream.report
+
+
+def _trajectories_on_ray(
+    stream: H5EpisodeStream, done: Collection[str], ray: Any, block: int
+) -> Iterator[tuple[str, Episode | None]]:
+    """stream.trajectories(), read and built by Ray tasks of `block` trajectories each, in order;
+    the blocks' reports are counted into `stream.report`."""
+    from geohat_data.cluster import map_ordered
+
+    todo = []
+    for key in stream.trajectory_keys:
+        if key in done:
+            stream.report.record_skip(key, "existing", "already converted into the store")
+            yield key, None
+        else:
+            todo.append(key)
+    jobs = [
+        (str(stream.path), stream.options, stream.task, todo[i : i + block])
+        for i in range(0, len(todo), max(1, block))
+    ]
+    for pairs, report in map_ordered(_convert_block, jobs, ray):
+        stream.report.add(report)
+        for key, episode in pairs:
+            yield key, episode
+        del pairs
+
+
+def _convert_block(
+    job: tuple[str, H5ConvertOptions, str, list[str]],
+) -> tuple[list[tuple[str, Episode | None]], H5ConvertReport]:
+    """One Ray task: the Episodes of trajectories `keys` of the recording at `path`."""
+    path, options, task, keys = job
+    with H5EpisodeStream(path, options, task=task) as stream:
+        return [(key, stream.read(key)) for key in keys], stream.report
