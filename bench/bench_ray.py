@@ -38,6 +38,46 @@ def _cpu_s() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+class RayCpuMeter:
+    """CPU seconds of this machine's Ray processes (actors, raylet, GCS, ...), sampled on a
+    thread: an actor is not a child of this process, so rusage misses it, and it exits before
+    it could be read at the end. Each process counts with its last sample."""
+
+    def __init__(self, interval_s: float = 0.25) -> None:
+        import threading
+
+        import psutil
+
+        self._psutil = psutil
+        self._seen: dict[int, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(interval_s,), daemon=True)
+        self._thread.start()
+
+    def _run(self, interval_s: float) -> None:
+        me = os.getpid()
+        while not self._stop.is_set():
+            for proc in self._psutil.process_iter(["pid", "name", "cmdline"]):
+                try:
+                    if proc.pid == me:
+                        continue
+                    name = proc.info["name"] or ""
+                    cmd = " ".join(proc.info["cmdline"] or [])
+                    if name.startswith("ray::") or "ray/" in cmd and "site-packages" in cmd:
+                        t = proc.cpu_times()
+                        self._seen[proc.pid] = t.user + t.system
+                except (self._psutil.NoSuchProcess, self._psutil.AccessDenied):
+                    continue
+            self._stop.wait(interval_s)
+
+    def total_s(self) -> float:
+        return sum(self._seen.values())
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", default="builtin_pick_cube")
@@ -63,11 +103,12 @@ def main() -> None:
     ray_start_s = time.perf_counter() - t0
     work = Path(tempfile.mkdtemp(prefix="bench_ray_"))
     runs: dict[str, list[tuple[float, float, float]]] = {"local": [], "ray": []}
+    meter = RayCpuMeter()
     try:
         for rep in range(args.repeats):
             for side in ("local", "ray"):
                 out = work / f"{side}{rep}.zarr"
-                c0, w0 = _cpu_s(), time.perf_counter()
+                c0, w0, r0 = _cpu_s(), time.perf_counter(), meter.total_s()
                 report = collect(
                     spec,
                     out,
@@ -76,16 +117,20 @@ def main() -> None:
                     progress=False,
                     ray=opts if side == "ray" else None,
                 )
-                wall, cpu = time.perf_counter() - w0, _cpu_s() - c0
+                # This process and its children (the local workers) plus the Ray processes.
+                wall = time.perf_counter() - w0
+                time.sleep(1.0)  # a last sample of the actors that just finished
+                cpu = _cpu_s() - c0 + meter.total_s() - r0
                 runs[side].append((wall, report.env_steps / wall, cpu))
                 print(
                     f"  {side:5s} run {rep}: {wall:6.1f} s wall, {report.env_steps} env steps "
-                    f"({report.env_steps / wall:.1f}/s), {cpu:.1f} s CPU (this process; Ray "
-                    f"actors' CPU is not a child's), {report.layout}",
+                    f"({report.env_steps / wall:.1f}/s), {cpu:.1f} s CPU "
+                    f"({report.env_steps / cpu:.2f} steps per CPU s), {report.layout}",
                     flush=True,
                 )
                 shutil.rmtree(out)
     finally:
+        meter.close()
         shutil.rmtree(work, ignore_errors=True)
         ray.shutdown()
 
@@ -98,10 +143,13 @@ def main() -> None:
         f"(once, not in the runs)"
     )
     for side in ("local", "ray"):
-        print(f"  {side:5s}: {med(side, 0):6.1f} s wall, {med(side, 1):.1f} env steps/s")
+        print(
+            f"  {side:5s}: {med(side, 0):6.1f} s wall, {med(side, 1):.1f} env steps/s, "
+            f"{med(side, 2):.1f} CPU s (workers, driver and Ray's own processes)"
+        )
     print(
         f"  Ray / local wall time: {med('ray', 0) / med('local', 0):.3f}x "
-        f"(target <= 1.05x); load average {load0:.2f} -> {os.getloadavg()[0]:.2f}"
+        f"(target <= 1.05x), CPU {med('ray', 2) / med('local', 2):.3f}x; load average {load0:.2f} -> {os.getloadavg()[0]:.2f}"
     )
 
 
