@@ -17,7 +17,7 @@ import zarr
 
 from geohat_data.embodiment import Embodiment
 from geohat_data.store.lock import StoreLockedError
-from geohat_data.store.reader import StoreError, open_store
+from geohat_data.store.reader import DatasetStore, StoreError, open_store
 from geohat_data.store.validate import validate_store
 from geohat_data.store.writer import EpisodeWriter
 from geohat_data.synthetic import synthetic_episode
@@ -298,6 +298,79 @@ def test_chunk_encoder_through_another_store() -> None:
     assert chunk_keys == sorted(k for k in stores[0]._store_dict if k.startswith("c/"))
     for k in chunk_keys:
         assert stores[0]._store_dict[k].to_bytes() == stores[1]._store_dict[k].to_bytes(), k
+
+
+def test_chunk_decoder_reads_what_zarr_reads(tmp_path: Path, emb: Embodiment) -> None:
+    """The training cache decodes chunks itself (store/chunks.py ChunkDecoder, store/cache.py);
+    it must give zarr's values bit for bit: every array of a store, whole or from rows that
+    split chunks, an all-fill chunk zarr never stored, RGB held channel-first, and arrays whose
+    codecs it does not know (read through zarr)."""
+    from geohat_data.store import cache
+    from geohat_data.store.chunks import ChunkDecoder
+
+    path = tmp_path / "s.zarr"
+    _write(path, emb, [0, 1, 2, 3], length=13)
+    # an all-invalid camera chunk: zarr stores no file for it
+    with EpisodeWriter(path) as w:
+        ep = synthetic_episode(emb, 16 * 3, seed=7)
+        ep.cameras["wrist"].pointmap[:] = 0
+        ep.cameras["wrist"].pointmap_valid[:] = False
+        w.append(ep)
+    store = open_store(path)
+    assert not (path / "data/wrist/pointmap_valid/c/5/0/0").exists()
+    keys = [k for k in store.arrays if not k.endswith("intrinsic_cv")]
+    for key in keys:
+        assert ChunkDecoder.for_array(store.arrays[key]) is not None, key
+    n = store.num_steps
+    for a, b in [(0, n), (3, 17), (15, 16), (20, n - 1)]:
+        for key in keys:
+            ref = store.read(key, a, b)
+            order = cache.held_order(key)
+            ref = ref.transpose(order) if order else ref
+            out = np.full(cache.held_layout(key, (b - a, *store.arrays[key].shape[1:])), 3,
+                          dtype=store.arrays[key].dtype)
+            cache.load_rows([(store, key, a, b, out)], threads=2)
+            assert out.dtype == ref.dtype and out.shape == ref.shape, key
+            assert np.array_equal(out.view(np.uint8), np.ascontiguousarray(ref).view(np.uint8)), (
+                key, a, b)
+
+    # codecs the decoder does not know: zarr reads them, same result
+    group = zarr.open_group(str(tmp_path / "other.zarr"), mode="w", zarr_format=3)
+    x = np.random.default_rng(0).normal(size=(40, 5, 3)).astype(np.float32)
+    for name, kw in {
+        "zstd": {"compressors": [zarr.codecs.ZstdCodec(level=1)]},
+        "sharded": {"shards": (16, 5, 3)},
+    }.items():
+        arr = group.create_array(name, shape=x.shape, chunks=(8, 5, 3), dtype="float32", **kw)
+        arr[:] = x
+        assert ChunkDecoder.for_array(arr) is None
+    other = DatasetStore.__new__(DatasetStore)  # just the arrays and their committed length
+    other.arrays = {"zstd": group["zstd"], "sharded": group["sharded"]}
+    other.episode_ends = np.array([40])
+    for key in other.arrays:
+        out = np.empty_like(x[5:33])
+        cache.load_rows([(other, key, 5, 33, out)])
+        np.testing.assert_array_equal(out, x[5:33])
+
+
+def test_fixed_scale_fast_path_is_exact() -> None:
+    """The float32 decoding of the PointMap's fixed-scale codec equals numcodecs' float64 one
+    for every int16 value, and is used only where that holds."""
+    from numcodecs import FixedScaleOffset
+
+    from geohat_data.store.chunks import _fast_fixed_scale
+
+    enc = np.arange(-(2**15), 2**15, dtype=np.int16)
+    for scale in (5000, 1000, 3, 0.5, 2**20):
+        codec = FixedScaleOffset(offset=0, scale=scale, dtype="<f4", astype="<i2")
+        fast = _fast_fixed_scale(codec)
+        assert fast is not None
+        got = np.divide(enc, fast, dtype=np.float32)
+        assert np.array_equal(got.view(np.uint32), codec.decode(enc).view(np.uint32)), scale
+    for kw in ({"offset": 1, "scale": 5000}, {"offset": 0, "scale": -5000},
+               {"offset": 0, "scale": 0.1}, {"offset": 0, "scale": 5000, "astype": "<i4"}):
+        kw = {"dtype": "<f4", "astype": "<i2", **kw}
+        assert _fast_fixed_scale(FixedScaleOffset(**kw)) is None, kw
 
 
 def test_interrupted_append_is_trimmed(tmp_path: Path, emb: Embodiment) -> None:

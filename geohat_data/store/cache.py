@@ -2,29 +2,41 @@
 stores written once into .npy files under a cache folder and memory-mapped (every DataLoader
 worker and every later run shares the same pages).
 
-Both read in chunk-aligned blocks of about 64 MB, so no chunk is decoded twice and the temporary
-copy stays small; RGB is kept channel-first, so a batch of crops is already (B, 3, C, C).
+Both decode the stores' chunks on a thread pool straight into the final arrays
+(`chunks.ChunkDecoder`: file reads, blosc and numpy release the GIL), RGB already channel-first
+(as it is stored), so a batch of crops is (B, 3, C, C); arrays whose codecs the decoder does not
+know are read through zarr in chunk-aligned blocks of about 64 MB instead.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import mmap
 import os
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from geohat_data.store.chunks import ChunkDecoder
 from geohat_data.store.reader import DatasetStore
 
 CACHE_DIR_ENV = "GEOHAT_CACHE_DIR"
-# Rows per zarr read when loading: a multiple of the 16-step chunks, large enough for zarr's
+# Rows per zarr read on the fallback path: a multiple of the chunks, large enough for zarr's
 # concurrent chunk decoding, small enough that the temporary copy stays around 64 MB.
 READ_BLOCK_BYTES = 64 << 20
+# Arrays of at least this size are allocated in transparent huge pages (empty_huge).
+HUGE_MIN_BYTES = 8 << 20
+# Decoding threads: one per usable CPU, at most this many.
+MAX_LOAD_THREADS = 16
 # (store index, first row, end row) of a contiguous range of store rows.
 Run = tuple[int, int, int]
+# One load job: rows [a, b) of data/<key> of a store into `out` (held layout).
+Job = tuple[DatasetStore, str, int, int, np.ndarray]
 
 
 def default_cache_dir() -> Path:
@@ -40,45 +52,132 @@ def held_layout(key: str, shape: tuple[int, ...]) -> tuple[int, ...]:
     return shape
 
 
+def held_order(key: str) -> tuple[int, ...] | None:
+    """The held array's axes as axes of the stored (logical) one; None: the same order."""
+    return (0, 3, 1, 2) if key.endswith("/rgb") else None
+
+
+def load_threads() -> int:
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - non-Linux
+        n = os.cpu_count() or 1
+    return max(1, min(MAX_LOAD_THREADS, n))
+
+
 def _block_steps(bytes_per_step: int, chunk_steps: int) -> int:
     steps = max(1, READ_BLOCK_BYTES // max(1, bytes_per_step))
     return max(chunk_steps, steps // chunk_steps * chunk_steps)
 
 
-def read_rows(
-    store: DatasetStore, key: str, a: int, b: int, out: np.ndarray, bar: Any = None
-) -> None:
-    """Store rows [a, b) of data/<key> into `out` (len b - a, held layout), in chunk-aligned
-    blocks; `bar` (a tqdm) advances by the bytes read."""
+def _step_bytes(store: DatasetStore, key: str) -> int:
     arr = store.arrays[key]
-    step_bytes = int(np.prod(arr.shape[1:])) * arr.dtype.itemsize
-    block = _block_steps(step_bytes, int(arr.chunks[0]))
+    return int(np.prod(arr.shape[1:])) * arr.dtype.itemsize
+
+
+def _zarr_read(store: DatasetStore, key: str, a: int, b: int, out: np.ndarray) -> None:
+    """The fallback: rows [a, b) through zarr, in chunk-aligned blocks."""
+    arr = store.arrays[key]
+    block = _block_steps(_step_bytes(store, key), int(arr.chunks[0]))
+    order = held_order(key)
     pos = a
     while pos < b:
         # align block ends to chunk boundaries so no chunk is decoded twice
         stop = min(b, (pos // block + 1) * block)
         rows = store.read(key, pos, stop)
-        dst = out[pos - a : stop - a]
-        if key.endswith("/rgb"):
-            dst[...] = rows.transpose(0, 3, 1, 2)
-        else:
-            dst[...] = rows
-        if bar is not None:
-            bar.update((stop - pos) * step_bytes)
+        out[pos - a : stop - a] = rows.transpose(order) if order else rows
         pos = stop
+
+
+def _tasks(job: Job) -> list[tuple[Callable[[], None], int]]:
+    """(decode call, bytes) per chunk of a job (one zarr read where there is no decoder)."""
+    store, key, a, b, out = job
+    step = _step_bytes(store, key)
+    dec = ChunkDecoder.for_array(store.arrays[key])
+    if dec is None:
+        return [(lambda: _zarr_read(store, key, a, b, out), (b - a) * step)]
+    c, order = dec.chunk_steps, held_order(key)
+    tasks = []
+    lo = a
+    while lo < b:
+        hi = min(b, (lo // c + 1) * c)
+        dst = out[lo - a : hi - a]
+        tasks.append(
+            ((lambda lo=lo, hi=hi, dst=dst: dec.decode_into(lo, hi, dst, order)), (hi - lo) * step)
+        )
+        lo = hi
+    return tasks
+
+
+def load_rows(jobs: Sequence[Job], bar: Any = None, threads: int | None = None) -> None:
+    """Run load jobs, their chunks decoded on `threads` threads (default `load_threads()`);
+    `bar` (a tqdm) advances by the bytes decoded."""
+    tasks = [t for job in jobs for t in _tasks(job)]
+    n = load_threads() if threads is None else max(1, int(threads))
+    if n == 1 or len(tasks) <= 1:
+        for fn, nbytes in tasks:
+            fn()
+            if bar is not None:
+                bar.update(nbytes)
+        return
+    with ThreadPoolExecutor(n, thread_name_prefix="geohat-load") as pool:
+        # in order, so the first failure is raised; the rest are cancelled or finish
+        futures = [(pool.submit(fn), nbytes) for fn, nbytes in tasks]
+        try:
+            for fut, nbytes in futures:
+                fut.result()
+                if bar is not None:
+                    bar.update(nbytes)
+        except BaseException:
+            for fut, _ in futures:
+                fut.cancel()
+            raise
+
+
+def read_rows(
+    store: DatasetStore, key: str, a: int, b: int, out: np.ndarray, bar: Any = None
+) -> None:
+    """Store rows [a, b) of data/<key> into `out` (len b - a, held layout); `bar` (a tqdm)
+    advances by the bytes read."""
+    load_rows([(store, key, a, b, out)], bar)
+
+
+def empty_huge(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+    """np.empty, in transparent huge pages where the system has them: filling a multi-GB
+    array faults its memory in 2 MB pages instead of 4 KB ones (several times less CPU)."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    advice = getattr(mmap, "MADV_HUGEPAGE", None)
+    if nbytes < HUGE_MIN_BYTES or advice is None:
+        return np.empty(shape, dtype)
+    m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    with contextlib.suppress(OSError):
+        m.madvise(advice)
+    return np.frombuffer(m, dtype=dtype).reshape(shape)
+
+
+def _alloc_runs(stores: Sequence[DatasetStore], runs: Sequence[Run], key: str) -> np.ndarray:
+    proto = stores[0].arrays[key]
+    num_rows = sum(b - a for _, a, b in runs)
+    return empty_huge(held_layout(key, (num_rows, *proto.shape[1:])), proto.dtype)
+
+
+def _run_jobs(
+    stores: Sequence[DatasetStore], runs: Sequence[Run], key: str, out: np.ndarray
+) -> list[Job]:
+    jobs, pos = [], 0
+    for s, a, b in runs:
+        jobs.append((stores[s], key, a, b, out[pos : pos + b - a]))
+        pos += b - a
+    return jobs
 
 
 def read_runs(
     stores: Sequence[DatasetStore], runs: Sequence[Run], key: str, bar: Any
 ) -> np.ndarray:
     """The rows of `runs` (in order) of data/<key> as one array in RAM."""
-    proto = stores[0].arrays[key]
-    num_rows = sum(b - a for _, a, b in runs)
-    out = np.empty(held_layout(key, (num_rows, *proto.shape[1:])), dtype=proto.dtype)
-    pos = 0
-    for s, a, b in runs:
-        read_rows(stores[s], key, a, b, out[pos : pos + b - a], bar)
-        pos += b - a
+    out = _alloc_runs(stores, runs, key)
+    load_rows(_run_jobs(stores, runs, key, out), bar)
     return out
 
 
@@ -104,7 +203,7 @@ def ensure_cached(cache_dir: Path, store: DatasetStore, key: str, bar: Any = Non
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=arr.dtype, shape=shape)
     try:
-        read_rows(store, key, 0, n, mm, bar)
+        load_rows([(store, key, 0, n, mm)], bar)
         mm.flush()
         del mm
         os.replace(tmp, path)
@@ -164,6 +263,9 @@ def load_arrays(
                 k: [ensure_cached(cache_dir, stores[s], k, bar) for s, _, _ in runs] for k in keys
             }
             return map_cached(files), files
-        return {k: read_runs(stores, runs, k, bar) for k in keys}, {}
+        arrays = {k: _alloc_runs(stores, runs, k) for k in keys}
+        # every array's chunks on one pool, so the threads stay busy across arrays
+        load_rows([job for k in keys for job in _run_jobs(stores, runs, k, arrays[k])], bar)
+        return arrays, {}
     finally:
         bar.close()

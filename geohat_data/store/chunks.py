@@ -1,5 +1,6 @@
 """Chunks of a zarr array encoded in the calling thread with the array's own codec objects and
-stored through its store: how the EpisodeWriter writes an episode's rows.
+stored through its store: how the EpisodeWriter writes an episode's rows; and decoded the same
+way straight into a caller's array: how the training cache loads a store (`ChunkDecoder`).
 
 zarr-python runs every codec of every chunk through `asyncio.to_thread` and a concurrent map;
 for the writer's few-MB chunks that machinery costs about as much CPU as the encoding itself
@@ -14,6 +15,7 @@ again; any codec chain not listed here goes through zarr.
 from __future__ import annotations
 
 import os
+import threading
 import uuid
 from pathlib import Path
 from typing import Any
@@ -23,6 +25,7 @@ import numpy as np
 import zarr
 from zarr.abc.codec import ArrayArrayCodec, BytesBytesCodec
 from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, TransposeCodec
+from zarr.codecs.numcodecs import Delta, FixedScaleOffset
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import LocalStore
@@ -184,3 +187,198 @@ def write_rows(array: zarr.Array, encoder: ChunkEncoder | None, start: int, rows
         array[start : start + rows.shape[0]] = rows
     else:
         encoder.write_rows(start, rows)
+
+
+# ------------------------------------------------------------------------------ decoding
+_scratch = threading.local()
+
+
+def _scratch_array(stage: int, dtype: np.dtype, n: int) -> np.ndarray:
+    """A per-thread buffer of `n` items of `dtype` for decoding stage `stage` (reused)."""
+    bufs = _scratch.__dict__.setdefault("bufs", {})
+    key = (stage, dtype.str)
+    buf = bufs.get(key)
+    if buf is None or buf.size < n:
+        buf = bufs[key] = np.empty(n, dtype=dtype)
+    return buf[:n]
+
+
+def _fast_fixed_scale(codec: Any) -> np.float32 | None:
+    """The float32 scale of a FixedScaleOffset that decodes exactly in float32, else None.
+
+    numcodecs decodes `(enc / scale + offset).astype(dtype)` in float64. With offset 0, a
+    positive scale exact in float32, integers of at most 16 bits (exact in float32) and a
+    float32 result, one float32 division gives the same bits: the float64 quotient rounded to
+    float32 equals the float32 quotient (double rounding is innocuous for division when
+    53 >= 2 * 24 + 2), and adding 0 changes nothing (no -0 arises with a positive scale).
+    """
+    try:
+        scale, offset = float(codec.scale), float(codec.offset)
+        dtype, astype = np.dtype(codec.dtype), np.dtype(codec.astype)
+    except (AttributeError, TypeError, ValueError):
+        return None
+    if (
+        offset == 0
+        and scale > 0
+        and float(np.float32(scale)) == scale
+        and dtype == np.dtype(np.float32)
+        and astype.kind in "iu"
+        and astype.itemsize <= 2
+    ):
+        return np.float32(scale)
+    return None
+
+
+class ChunkDecoder:
+    """Decodes one array's chunks (axis 0 = steps) into a caller's array, in the calling thread:
+    the calls zarr's codec pipeline makes with the same codec objects, in reverse order, without
+    its per-chunk event-loop hops, writing the last stage straight into the destination where
+    the layout allows. Decoding chunks on a thread pool runs them in parallel (file reads,
+    blosc and numpy release the GIL). Missing chunks read as the fill value, as in zarr."""
+
+    def __init__(
+        self,
+        array: zarr.Array,
+        order: tuple[int, ...] | None,
+        filters: list[tuple[str, Any, Any]],
+        stage_dtype: np.dtype,
+        compressors: list[Any],
+        root: Path,
+    ) -> None:
+        self.array = array
+        self.chunk_steps = int(array.chunks[0])
+        self.dtype = np.dtype(array.dtype)
+        self.order = order  # transpose codec order (stored axes = logical axes permuted)
+        self.filters = filters  # encode order: (kind, numcodecs codec, fast parameter)
+        self.stage_dtype = stage_dtype  # dtype the bytes codec sees
+        self.compressors = compressors  # encode order
+        self.chunk_shape = tuple(int(c) for c in array.chunks)
+        self.stored_shape = tuple(self.chunk_shape[i] for i in order) if order else self.chunk_shape
+        self.items = int(np.prod(self.chunk_shape))
+        self.fill = array.metadata.fill_value
+        prefix = array.path
+        self._key = (lambda k: f"{prefix}/{k}") if prefix else (lambda k: k)
+        self._root = root
+        self._n_axes = len(array.shape)
+
+    @classmethod
+    def for_array(cls, array: zarr.Array) -> ChunkDecoder | None:
+        """A decoder, or None where zarr must read: sharding, chunks that split a step, a store
+        other than a LocalStore, codecs other than transpose / numcodecs delta and fixed-scale
+        filters / bytes / Blosc / numcodecs compressors."""
+        meta = array.metadata
+        if getattr(meta, "zarr_format", None) != 3 or array.shards is not None:
+            return None
+        if tuple(array.chunks[1:]) != tuple(array.shape[1:]):
+            return None
+        store = array.store
+        root = getattr(store, "root", None)
+        if not isinstance(store, LocalStore) or not isinstance(root, Path):
+            return None
+        order = None
+        filters: list[tuple[str, Any, Any]] = []
+        compressors: list[Any] = []
+        dtype = np.dtype(array.dtype)
+        stage = None
+        for codec in meta.codecs:
+            numcodec = getattr(codec, "_codec", None)
+            if isinstance(codec, TransposeCodec):
+                if filters or order is not None:
+                    return None
+                order = tuple(int(i) for i in codec.order)
+            elif isinstance(codec, (Delta, FixedScaleOffset)) and numcodec is not None:
+                if np.dtype(numcodec.dtype) != dtype:
+                    return None
+                fast = _fast_fixed_scale(numcodec) if isinstance(codec, FixedScaleOffset) else None
+                filters.append(("delta" if isinstance(codec, Delta) else "scale", numcodec, fast))
+                dtype = np.dtype(numcodec.astype)
+            elif isinstance(codec, BytesCodec):
+                endian = codec.endian.value if codec.endian else None
+                stage = dtype
+                if endian is not None and dtype.itemsize > 1:
+                    stage = dtype.newbyteorder("<" if endian == "little" else ">")
+            elif isinstance(codec, BloscCodec) and hasattr(codec, "_blosc_codec"):
+                compressors.append(codec._blosc_codec)
+            elif isinstance(codec, BytesBytesCodec) and numcodec is not None:
+                compressors.append(numcodec)
+            else:
+                return None
+        if stage is None:
+            return None
+        return cls(array, order, filters, stage, compressors, root)
+
+    def _permutation(self, held: tuple[int, ...] | None) -> tuple[int, ...]:
+        """Stored axes in the order of the destination's axes (`held`: the destination's axes
+        as logical axes; None = the logical order)."""
+        n = len(self.chunk_shape)
+        inv = tuple(int(i) for i in np.argsort(self.order)) if self.order else tuple(range(n))
+        held = held or tuple(range(n))
+        return tuple(inv[h] for h in held)
+
+    def _read(self, k: int) -> bytes | None:
+        key = self.array.metadata.encode_chunk_key((k,) + (0,) * (self._n_axes - 1))
+        try:
+            with open(self._root / self._key(key), "rb") as fh:
+                return fh.read()
+        except FileNotFoundError:
+            return None
+
+    def decode_into(
+        self, lo: int, hi: int, dst: np.ndarray, held: tuple[int, ...] | None = None
+    ) -> None:
+        """Array rows [lo, hi), all inside one chunk, into `dst` (hi - lo rows with the step
+        axes ordered as `held`, logical axes; None = logical order)."""
+        c = self.chunk_steps
+        k = lo // c
+        r0, r1 = lo - k * c, hi - k * c
+        if not 0 <= r0 < r1 <= c:
+            raise ValueError(f"rows [{lo}, {hi}) are not inside one chunk of {c} steps")
+        raw = self._read(k)
+        if raw is None:  # never written: all fill value
+            dst[...] = self.fill
+            return
+        perm = self._permutation(held)
+        last_dtype = np.dtype(self.filters[0][1].dtype) if self.filters else self.stage_dtype
+        direct = (
+            r0 == 0
+            and r1 == c
+            and perm == tuple(range(len(perm)))
+            and dst.flags.c_contiguous
+            and dst.dtype == last_dtype
+        )
+        final = dst.reshape(-1) if direct else None
+        # bytes-bytes codecs, last applied first
+        data: Any = raw
+        for comp in reversed(self.compressors[1:]):
+            data = comp.decode(data)
+        n_stage = self.items
+        target = final if (final is not None and not self.filters) else None
+        if target is None:
+            target = _scratch_array(0, self.stage_dtype, n_stage)
+        if self.compressors:
+            self.compressors[0].decode(data, out=target.view(np.uint8))
+        else:
+            target.view(np.uint8)[...] = np.frombuffer(data, np.uint8)
+        x = target
+        # array-array filters, last applied first
+        for i, (kind, codec, fast) in enumerate(reversed(self.filters)):
+            last = i == len(self.filters) - 1
+            out_dtype = np.dtype(codec.dtype)
+            out = (
+                final if (last and final is not None) else _scratch_array(i + 1, out_dtype, n_stage)
+            )
+            enc = x.view(codec.astype)
+            if last and final is None and fast is not None:
+                # the scaling writes the destination itself, in its axis order
+                enc = enc.reshape(self.stored_shape).transpose(perm)[r0:r1]
+                np.divide(enc, fast, out=dst)
+                return
+            if kind == "delta":
+                np.cumsum(enc, out=out)  # as numcodecs' Delta.decode
+            elif fast is not None:
+                np.divide(enc, fast, out=out)
+            else:
+                out[...] = np.asarray(codec.decode(enc)).reshape(-1)
+            x = out
+        if final is None:
+            np.copyto(dst, x.reshape(self.stored_shape).transpose(perm)[r0:r1])
