@@ -34,12 +34,13 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
+from torch.utils.data import Dataset, Sampler, get_worker_info
 
 from geohat_data.crops import CROP_SIZE, sample_crop_offsets
 from geohat_data.embodiment import Embodiment
 from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, perturb_pointmap
 from geohat_data.hashing import stable_hash
+from geohat_data.loader import GeoHATLoader
 from geohat_data.normalize import (
     ActionNormalizer,
     Normalizer,
@@ -54,6 +55,7 @@ from geohat_data.store.reader import DatasetStore, open_store
 __all__ = [
     "DatasetConfig",
     "GeoHATDataset",
+    "GeoHATLoader",
     "IndexBatchSampler",
     "Normalizer",
     "make_loader",
@@ -473,11 +475,38 @@ class GeoHATDataset(Dataset):
                 out.index_copy_(0, torch.from_numpy(sel), part)
         return out
 
+    def batch_layout(self, batch_size: int) -> dict[str, Any]:
+        """{key: (shape, torch dtype)} of a `get_batch` result of `batch_size` samples, nested as
+        the batch is (per-camera dicts under "rgb", "pointmap", "pointmap_valid"): what a
+        preallocated `out` must hold."""
+        b, c, h = int(batch_size), self.crop_size, self.horizon
+        rgb = torch.float32 if self.rgb_dtype == "float32" else torch.uint8
+        return {
+            "rgb": {cam: ((b, 3, c, c), rgb) for cam in self.cameras},
+            "pointmap": {cam: ((b, c, c, 3), torch.float32) for cam in self.cameras},
+            "pointmap_valid": {cam: ((b, c, c), torch.bool) for cam in self.cameras},
+            "state": ((b, self.embodiment.state_dim), torch.float32),
+            "action_arm": ((b, h, len(self.arm_dims)), torch.float32),
+            "action_base": ((b, h, len(self.base_dims)), torch.float32),
+            "is_pad": ((b, h), torch.bool),
+            "episode": ((b,), torch.int64),
+            "step": ((b,), torch.int64),
+        }
+
     def get_batch(
-        self, indices: np.ndarray | Sequence[int], epoch: int | None = None
+        self,
+        indices: np.ndarray | Sequence[int],
+        epoch: int | None = None,
+        *,
+        out: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
         """A whole batch of samples as torch tensors with a leading batch axis: one vectorized
-        gather per array (no per-sample Python loop, except for the opt-in perturbations)."""
+        gather per array (no per-sample Python loop, except for the opt-in perturbations).
+
+        out: preallocated tensors laid out as `batch_layout(n)` for some n >= len(indices) (a
+        loader's shared-memory slot); the batch is written into their first len(indices) rows
+        and returned as views of them. The values are the same with or without `out`.
+        """
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         n = len(self)
         if idx.size and (idx.min() < -n or idx.max() >= n):
@@ -486,6 +515,27 @@ class GeoHATDataset(Dataset):
         epoch = self.epoch if epoch is None else int(epoch)
         rows = self._sample_row[idx]
         ends = self._sample_end[idx]
+        c, b = self.crop_size, len(idx)
+
+        def dest(shape: tuple[int, ...], dtype: torch.dtype, *path: str) -> torch.Tensor:
+            if out is None:
+                return _alloc(shape, dtype)
+            t = out
+            for key in path:
+                t = t[key]
+            if t.dtype != dtype or tuple(t.shape[1:]) != shape[1:] or t.shape[0] < b:
+                raise ValueError(
+                    f"get_batch: out[{'/'.join(path)}] is {tuple(t.shape)} {t.dtype}, "
+                    f"needs {shape} {dtype}"
+                )
+            return t[:b]
+
+        def put(value: np.ndarray, dtype: torch.dtype, *path: str) -> torch.Tensor:
+            if out is None:
+                return torch.from_numpy(np.ascontiguousarray(value))
+            t = dest(value.shape, dtype, *path)
+            t.numpy()[...] = value
+            return t
 
         k = rows[:, None] + np.arange(self.horizon, dtype=np.int64)[None]
         is_pad = k >= ends[:, None]
@@ -498,7 +548,6 @@ class GeoHATDataset(Dataset):
 
         rgb, pm, valid = {}, {}, {}
         perturb = self.depth_noise_sigma_mm > 0 or self.depth_dropout_fraction > 0
-        c, b = self.crop_size, len(idx)
         for ci, cam in enumerate(self.cameras):
             top, left = sample_crop_offsets(
                 self.image_size,
@@ -513,14 +562,24 @@ class GeoHATDataset(Dataset):
                 im8 = self._gather(
                     f"{cam}/rgb", rows, top, left, torch.empty((b, 3, c, c), dtype=torch.uint8)
                 )
-                im = torch.div(im8, 255.0, out=_alloc((b, 3, c, c), torch.float32))
+                im = torch.div(im8, 255.0, out=dest((b, 3, c, c), torch.float32, "rgb", cam))
             else:
-                im = self._gather(f"{cam}/rgb", rows, top, left, _alloc((b, 3, c, c), torch.uint8))
+                im = self._gather(
+                    f"{cam}/rgb", rows, top, left, dest((b, 3, c, c), torch.uint8, "rgb", cam)
+                )
             p = self._gather(
-                f"{cam}/pointmap", rows, top, left, _alloc((b, c, c, 3), torch.float32)
+                f"{cam}/pointmap",
+                rows,
+                top,
+                left,
+                dest((b, c, c, 3), torch.float32, "pointmap", cam),
             )
             v = self._gather(
-                f"{cam}/pointmap_valid", rows, top, left, _alloc((b, c, c), torch.bool)
+                f"{cam}/pointmap_valid",
+                rows,
+                top,
+                left,
+                dest((b, c, c), torch.bool, "pointmap_valid", cam),
             )
             if perturb:
                 self._perturb(p.numpy(), v.numpy(), idx, epoch, ci)
@@ -530,12 +589,12 @@ class GeoHATDataset(Dataset):
             "rgb": rgb,
             "pointmap": pm,
             "pointmap_valid": valid,
-            "state": torch.from_numpy(np.ascontiguousarray(self._state_n[rows])),
-            "action_arm": torch.from_numpy(np.ascontiguousarray(act[..., self.arm_dims])),
-            "action_base": torch.from_numpy(np.ascontiguousarray(act[..., self.base_dims])),
-            "is_pad": torch.from_numpy(is_pad),
-            "episode": torch.from_numpy(self._sample_episode[idx]),
-            "step": torch.from_numpy(self._sample_step[idx]),
+            "state": put(self._state_n[rows], torch.float32, "state"),
+            "action_arm": put(act[..., self.arm_dims], torch.float32, "action_arm"),
+            "action_base": put(act[..., self.base_dims], torch.float32, "action_base"),
+            "is_pad": put(is_pad, torch.bool, "is_pad"),
+            "episode": put(self._sample_episode[idx], torch.int64, "episode"),
+            "step": put(self._sample_step[idx], torch.int64, "step"),
         }
 
     def _perturb(
@@ -637,9 +696,10 @@ def make_loader(
     persistent_workers: bool = False,
     prefetch_factor: int | None = None,
     multiprocessing_context: str | None = None,
-) -> DataLoader:
-    """A DataLoader whose workers each build whole batches with `dataset.get_batch` (no per-sample
-    `__getitem__`, no collate). Shuffle order and augmentation depend on (seed, epoch) only."""
+) -> GeoHATLoader:
+    """A loader of whole batches built by `dataset.get_batch` (no per-sample `__getitem__`, no
+    collate): in this process, or in `num_workers` processes writing into shared-memory batch
+    slots (geohat_data/loader.py). Shuffle order and augmentation depend on (seed, epoch) only."""
     sampler = IndexBatchSampler(
         len(dataset),
         batch_size,
@@ -648,18 +708,12 @@ def make_loader(
         seed=dataset.seed if seed is None else seed,
         epoch=epoch,
     )
-    kwargs: dict[str, Any] = {}
-    if num_workers > 0:
-        kwargs["persistent_workers"] = persistent_workers
-        if prefetch_factor is not None:
-            kwargs["prefetch_factor"] = prefetch_factor
-        if multiprocessing_context is not None:
-            kwargs["multiprocessing_context"] = multiprocessing_context
-    return DataLoader(
-        BatchView(dataset),
-        batch_size=None,
-        sampler=sampler,
+    return GeoHATLoader(
+        dataset,
+        sampler,
         num_workers=num_workers,
         pin_memory=pin_memory,
-        **kwargs,
+        persistent_workers=persistent_workers,
+        prefetch_factor=prefetch_factor,
+        multiprocessing_context=multiprocessing_context,
     )

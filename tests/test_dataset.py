@@ -349,8 +349,9 @@ def _collect(loader) -> list[dict]:
 def test_dataloader_workers(stores: dict) -> None:
     tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.2)
     ref = _collect(make_loader(tr, 8, shuffle=True, num_workers=0, seed=5))
+    # every batch kept: the first held_batches are slot views, the rest copies
     got = _collect(make_loader(tr, 8, shuffle=True, num_workers=2, seed=5))
-    assert len(ref) == len(got) == -(-len(tr) // 8)
+    assert len(ref) == len(got) == -(-len(tr) // 8) > 4
     for a, b in zip(ref, got, strict=True):
         _assert_trees_equal(a, b)
     seen = sorted(zip(torch.cat([b["episode"] for b in got]).tolist(),
@@ -364,6 +365,90 @@ def test_dataloader_workers(stores: dict) -> None:
     plain = DataLoader(tr, batch_size=8, shuffle=False, num_workers=2)
     first = next(iter(plain))
     _assert_trees_equal(first, tr.get_batch(np.arange(8)))
+
+
+def test_get_batch_into_preallocated_out(stores: dict) -> None:
+    for rgb_dtype in ("uint8", "float32"):
+        tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.2, rgb_dtype=rgb_dtype,
+                           depth_noise_sigma_mm=20.0, depth_dropout_fraction=0.1)
+        layout = tr.batch_layout(16)
+        out = {k: ({c: torch.full(v[0], 7, dtype=v[1]) for c, v in d.items()} if isinstance(d, dict)
+                   else torch.full(d[0], 7, dtype=d[1])) for k, d in layout.items()}
+        idx = np.array([3, 0, len(tr) - 1, 5, 9])
+        got = tr.get_batch(idx, epoch=2, out=out)
+        _assert_trees_equal(got, tr.get_batch(idx, epoch=2))
+        assert got["pointmap"]["head"].data_ptr() == out["pointmap"]["head"].data_ptr()
+        assert torch.all(out["step"][len(idx):] == 7)  # rows past the batch untouched
+        with pytest.raises(ValueError, match="out"):
+            tr.get_batch(np.arange(17), out=out)
+
+
+@pytest.mark.parametrize("workers", [1, 3])
+def test_loader_workers_equal_in_process(stores: dict, workers: int) -> None:
+    """Any worker count, persistent workers over several passes, a partial last batch: the
+    batches of the in-process loader, pass for pass."""
+    ds = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2)
+    ref = make_loader(ds, 10, shuffle=True, num_workers=0, seed=2)
+    loader = make_loader(ds, 10, shuffle=True, num_workers=workers, seed=2,
+                         persistent_workers=True, prefetch_factor=1)
+    assert len(loader) == len(ref) == -(-len(ds) // 10) and len(ds) % 10
+    for _ in range(2):
+        want = [ref_b for ref_b in ref]
+        got = [b for b in loader]
+        assert len(got) == len(want)
+        for a, b in zip(want, got, strict=True):
+            _assert_trees_equal(a, b)
+    pids = [p.pid for p in loader._pool.procs]
+    assert len(pids) == workers and all(p.is_alive() for p in loader._pool.procs)
+    loader.close()
+    assert loader._pool is None
+
+
+def test_loader_slots_are_reused_only_when_released(stores: dict) -> None:
+    ds = GeoHATDataset(stores["a"], split="all")
+    ref = [b for b in make_loader(ds, 4, shuffle=True, num_workers=0, seed=1)]
+    loader = make_loader(ds, 4, shuffle=True, num_workers=2, seed=1)
+    it = iter(loader)
+    first = next(it)
+    kept_view = first["pointmap"]["wrist"][1:3]  # a view outlives its batch dict
+    kept_np = first["rgb"]["head"].numpy()
+    ring = loader._ring
+    del first
+    assert ring.leased == 1
+    for i, b in enumerate(it, start=1):
+        _assert_trees_equal(b, ref[i])
+        assert ring.leased <= loader.held_batches
+    del b
+    assert torch.equal(kept_view, ref[0]["pointmap"]["wrist"][1:3])
+    assert np.array_equal(kept_np, ref[0]["rgb"]["head"].numpy())
+    assert ring.leased == 1
+    del kept_view
+    assert ring.leased == 1  # kept_np still views the slot
+    del kept_np
+    assert ring.leased == 0 and ring.free == ring.num_slots
+
+
+def test_loader_abandoned_pass_and_worker_errors(stores: dict, monkeypatch) -> None:
+    ds = GeoHATDataset(stores["a"], split="all")
+    ref = [b for b in make_loader(ds, 8, shuffle=False, num_workers=0)]
+    loader = make_loader(ds, 8, shuffle=False, num_workers=2, persistent_workers=True)
+    it = iter(loader)
+    next(it)
+    again = [b for b in loader]  # a new pass ends the first one, its slots come back
+    with pytest.raises(StopIteration):
+        next(it)
+    for a, b in zip(ref, again, strict=True):
+        _assert_trees_equal(a, b)
+    del again
+    assert loader._ring.free == loader._ring.num_slots
+    loader.close()
+
+    def broken(self, indices, epoch=None, *, out=None):
+        raise ValueError("boom in get_batch")
+
+    monkeypatch.setattr(GeoHATDataset, "get_batch", broken)  # forked workers inherit it
+    with pytest.raises(RuntimeError, match="boom in get_batch"):
+        next(iter(make_loader(ds, 8, shuffle=False, num_workers=1)))
 
 
 def test_mmap_cache_created_once_and_reused(stores: dict, tmp_path: Path,

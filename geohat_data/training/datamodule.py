@@ -1,5 +1,6 @@
 """The LightningDataModule of GeoHAT training: train / val GeoHATDatasets split by episode, served
-as whole batches by `GeoHATDataset.get_batch` in the loader workers.
+as whole batches by `GeoHATDataset.get_batch` (in worker processes writing shared-memory batch
+slots: geohat_data/loader.py).
 
 The shuffle order and the augmentation are a function of (seed, epoch) only, so every rank of a
 multi-GPU run computes the same batch order and takes its own share of the batches (Lightning's
@@ -16,9 +17,10 @@ from typing import Any, Literal
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import Sampler
 
-from geohat_data.dataset import BatchView, DatasetConfig, GeoHATDataset, IndexBatchSampler
+from geohat_data.dataset import DatasetConfig, GeoHATDataset, IndexBatchSampler
+from geohat_data.loader import GeoHATLoader
 from geohat_data.store.reader import open_store
 
 # "auto" keeps the split in process memory while it takes at most this share of the machine's
@@ -45,6 +47,10 @@ class RankBatchSampler(Sampler):
         self.batches = IndexBatchSampler(num_samples, batch_size, **kwargs)
         self.rank = int(rank)
         self.world_size = int(world_size)
+
+    @property
+    def batch_size(self) -> int:
+        return self.batches.batch_size
 
     def set_epoch(self, epoch: int) -> None:
         self.batches.set_epoch(epoch)
@@ -239,7 +245,7 @@ class GeoHATDataModule(pl.LightningDataModule):
         return out
 
     # ------------------------------------------------------------------------ loaders
-    def _loader(self, dataset: GeoHATDataset, batch_size: int, shuffle: bool) -> DataLoader:
+    def _loader(self, dataset: GeoHATDataset, batch_size: int, shuffle: bool) -> GeoHATLoader:
         trainer = getattr(self, "trainer", None)
         rank = int(trainer.global_rank) if trainer is not None else 0
         world = self._world_size()
@@ -258,24 +264,20 @@ class GeoHATDataModule(pl.LightningDataModule):
         if len(sampler) == 0:
             # fewer batches than ranks: every rank reads the first one rather than none
             sampler = RankBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=dataset.seed)
-        kwargs: dict[str, Any] = {}
-        if self.num_workers > 0:
-            kwargs["persistent_workers"] = True
         accelerator = getattr(getattr(trainer, "accelerator", None), "__class__", type(None))
         pin = torch.cuda.is_available() and "CUDA" in accelerator.__name__
-        return DataLoader(
-            BatchView(dataset),
-            batch_size=None,
-            sampler=sampler,
+        return GeoHATLoader(
+            dataset,
+            sampler,
             num_workers=self.num_workers,
             pin_memory=pin,
-            **kwargs,
+            persistent_workers=self.num_workers > 0,
         )
 
-    def train_dataloader(self) -> DataLoader:
+    def train_dataloader(self) -> GeoHATLoader:
         return self._loader(self._require(), self.batch_size, shuffle=True)
 
-    def val_dataloader(self) -> DataLoader | list:
+    def val_dataloader(self) -> GeoHATLoader | list:
         self._require()
         if self.val_set is None:
             return []
