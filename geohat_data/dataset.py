@@ -27,6 +27,7 @@ advances the epoch on every pass and sends it along with each index batch.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -190,6 +191,19 @@ def _alloc(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         except (AttributeError, RuntimeError):  # private API: fall back to a plain tensor
             pass
     return torch.empty(shape, dtype=dtype)
+
+
+_scratch = threading.local()
+
+
+def _scratch_u8(shape: tuple[int, ...]) -> torch.Tensor:
+    """A per-thread uint8 buffer of `shape`, reused: the float32 RGB path gathers its crops
+    here first (a fresh multi-MB buffer a batch would be mapped and faulted in each time)."""
+    n = math.prod(shape)
+    buf = getattr(_scratch, "u8", None)
+    if buf is None or buf.numel() < n:
+        buf = _scratch.u8 = torch.empty(n, dtype=torch.uint8)
+    return buf[:n].view(shape)
 
 
 # -------------------------------------------------------------------------------- dataset
@@ -559,10 +573,10 @@ class GeoHATDataset(Dataset):
                 camera=ci,
             )
             if self.rgb_dtype == "float32":
-                im8 = self._gather(
-                    f"{cam}/rgb", rows, top, left, torch.empty((b, 3, c, c), dtype=torch.uint8)
-                )
-                im = torch.div(im8, 255.0, out=dest((b, 3, c, c), torch.float32, "rgb", cam))
+                im8 = self._gather(f"{cam}/rgb", rows, top, left, _scratch_u8((b, 3, c, c)))
+                # x / 255 in float32, as torch.div(im8, 255.0) computes it (the same bits), but
+                # converting first and dividing in place runs vectorized: 2x faster
+                im = dest((b, 3, c, c), torch.float32, "rgb", cam).copy_(im8).div_(255.0)
             else:
                 im = self._gather(
                     f"{cam}/rgb", rows, top, left, dest((b, 3, c, c), torch.uint8, "rgb", cam)

@@ -41,6 +41,8 @@ __all__ = ["BatchRing", "GeoHATLoader"]
 
 _PAGE = mmap.PAGESIZE
 _ALIGN = 64
+# Batches the main process may build itself while it waits for the workers (GeoHATLoader).
+_LOCAL_AHEAD = 2
 # madvise(MADV_POPULATE_WRITE) (Linux >= 5.14): fault a mapping's pages in with one call.
 _MADV_POPULATE_WRITE = getattr(mmap, "MADV_POPULATE_WRITE", 23)
 
@@ -261,11 +263,11 @@ class _Pool:
         self.load[w] += 1
         self.owner[seq] = w
 
-    def results(self) -> list[tuple[int, str | None]]:
-        """At least one finished task's (seq, error traceback or None); raises if a worker
-        died."""
+    def results(self, block: bool = True) -> list[tuple[int, str | None]]:
+        """Finished tasks' (seq, error traceback or None): at least one if `block`, else those
+        ready now; raises if a worker died."""
         while True:
-            ready = wait(self.conns, timeout=5.0)
+            ready = wait(self.conns, timeout=5.0 if block else 0)
             out = []
             for conn in ready:
                 w = self.conns.index(conn)
@@ -280,7 +282,7 @@ class _Pool:
                     ) from None
                 self.load[self.owner.pop(seq)] -= 1
                 out.append((seq, err))
-            if out:
+            if out or not block:
                 return out
             for w, p in enumerate(self.procs):
                 if not p.is_alive():
@@ -349,6 +351,7 @@ class GeoHATLoader:
         self.multiprocessing_context = multiprocessing_context
         self.held_batches = int(held_batches)
         self._ring: BatchRing | None = None
+        self._local_ring: BatchRing | None = None
         self._pool: _Pool | None = None
         self._active: Any = None
 
@@ -369,16 +372,37 @@ class GeoHATLoader:
 
     # ---------------------------------------------------------------------- in process
     def _iter_local(self) -> Iterator[dict[str, Any]]:
+        # The same slots in process: batches written into memory that stays mapped and faulted
+        # in (a fresh ~30-50 MB batch a step costs page faults: glibc maps and unmaps blocks
+        # that large); once held_batches are out, fresh tensors.
+        if self._local_ring is None and not self.pin_memory and self.held_batches > 0:
+            layout = self.dataset.batch_layout(self.batch_size)
+            self._local_ring = BatchRing(layout, self.held_batches)
+        ring = self._local_ring
         for epoch, indices in self.sampler:
-            batch = self.dataset.get_batch(indices, epoch=epoch)
-            yield _pin(batch) if self.pin_memory else batch
+            n = len(indices)
+            if n > self.batch_size:
+                raise ValueError(
+                    f"sampler yielded {n} indices, more than its batch_size {self.batch_size}"
+                )
+            if ring is None or ring.leased >= self.held_batches:
+                batch = self.dataset.get_batch(indices, epoch=epoch)
+                yield _pin(batch) if self.pin_memory else batch
+                continue
+            slot = ring.acquire()
+            try:
+                self.dataset.get_batch(indices, epoch=epoch, out=ring.views(slot))
+            except BaseException:
+                ring.release(slot)
+                raise
+            yield ring.lease(slot, n)
 
     # ---------------------------------------------------------------------- workers
     def _ensure_pool(self) -> tuple[BatchRing, _Pool]:
         if self._ring is None:
             depth = self.num_workers * self.prefetch_factor
             layout = self.dataset.batch_layout(self.batch_size)
-            self._ring = BatchRing(layout, depth + self.held_batches)
+            self._ring = BatchRing(layout, depth + _LOCAL_AHEAD + self.held_batches)
         if self._pool is None:
             self._pool = _Pool(
                 self.dataset, self._ring, self.num_workers, self.multiprocessing_context
@@ -400,34 +424,65 @@ class GeoHATLoader:
         ring, pool = self._ensure_pool()
         depth = self.num_workers * self.prefetch_factor
         batches = iter(self.sampler)
-        pending: dict[int, tuple[int, int]] = {}  # seq -> (slot, n): dispatched, not handed out
-        done: dict[int, str | None] = {}
+        pending: dict[int, tuple[int, int]] = {}  # seq -> (slot, n): not handed out yet
+        done: dict[int, str | None] = {}  # seq -> error (None: the slot holds the batch)
+        local: set[int] = set()  # seqs built here, waiting for their turn
         sent = got = 0
         exhausted = False
+
+        def take() -> tuple[int, np.ndarray] | None:
+            nonlocal exhausted
+            if exhausted:
+                return None
+            try:
+                epoch, indices = next(batches)
+            except StopIteration:
+                exhausted = True
+                return None
+            indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+            if len(indices) > self.batch_size:
+                raise ValueError(
+                    f"sampler yielded {len(indices)} indices, more than its batch_size "
+                    f"{self.batch_size}"
+                )
+            return int(epoch), indices
+
         try:
             while True:
-                while not exhausted and len(pending) < depth:
-                    try:
-                        epoch, indices = next(batches)
-                    except StopIteration:
-                        exhausted = True
+                while len(pending) - len(local) < depth:
+                    item = take()
+                    if item is None:
                         break
-                    indices = np.asarray(indices, dtype=np.int64).reshape(-1)
-                    if len(indices) > self.batch_size:
-                        raise ValueError(
-                            f"sampler yielded {len(indices)} indices, more than its batch_size "
-                            f"{self.batch_size}"
-                        )
                     slot = ring.acquire()
-                    pending[sent] = (slot, len(indices))
-                    pool.submit(sent, int(epoch), indices, slot)
+                    pending[sent] = (slot, len(item[1]))
+                    pool.submit(sent, item[0], item[1], slot)
                     sent += 1
                 if got == sent:
                     return
                 while got not in done:
-                    done.update(pool.results())
+                    ready = pool.results(block=False)
+                    if ready:
+                        done.update(ready)
+                        continue
+                    # Nothing ready: rather than wait, build the next batch here (the workers
+                    # stay busy with theirs), so no worker count is slower than in process.
+                    item = take() if len(local) < _LOCAL_AHEAD else None
+                    if item is None:
+                        done.update(pool.results())
+                        continue
+                    slot = ring.acquire()
+                    try:
+                        self.dataset.get_batch(item[1], epoch=item[0], out=ring.views(slot))
+                    except BaseException:
+                        ring.release(slot)
+                        raise
+                    pending[sent] = (slot, len(item[1]))
+                    done[sent] = None
+                    local.add(sent)
+                    sent += 1
                 err = done.pop(got)
                 slot, n = pending.pop(got)
+                local.discard(got)
                 got += 1
                 if err is not None:
                     ring.release(slot)

@@ -12,7 +12,13 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from geohat_data.dataset import GeoHATDataset, Normalizer, make_loader, pooled_stats
+from geohat_data.dataset import (
+    GeoHATDataset,
+    IndexBatchSampler,
+    Normalizer,
+    make_loader,
+    pooled_stats,
+)
 from geohat_data.embodiment import Embodiment
 from geohat_data.store.reader import DatasetStore, open_store
 from geohat_data.store.writer import EpisodeWriter
@@ -254,7 +260,7 @@ def test_rgb_float(stores: dict, ds_all: GeoHATDataset) -> None:
     idx = np.arange(0, len(f), 7)
     x, u = f.get_batch(idx)["rgb"]["wrist"], ds_all.get_batch(idx)["rgb"]["wrist"]
     assert x.dtype == torch.float32 and float(x.min()) >= 0.0 and float(x.max()) <= 1.0
-    torch.testing.assert_close(x, u.float() / 255.0)
+    assert torch.equal(x, torch.div(u, 255.0))  # bit for bit, as before it was vectorized
 
 
 def test_depth_perturbations(stores: dict, ds_all: GeoHATDataset) -> None:
@@ -404,15 +410,16 @@ def test_loader_workers_equal_in_process(stores: dict, workers: int) -> None:
     assert loader._pool is None
 
 
-def test_loader_slots_are_reused_only_when_released(stores: dict) -> None:
+@pytest.mark.parametrize("workers", [0, 2])
+def test_loader_slots_are_reused_only_when_released(stores: dict, workers: int) -> None:
     ds = GeoHATDataset(stores["a"], split="all")
-    ref = [b for b in make_loader(ds, 4, shuffle=True, num_workers=0, seed=1)]
-    loader = make_loader(ds, 4, shuffle=True, num_workers=2, seed=1)
+    ref = [ds.get_batch(idx, epoch=e) for e, idx in IndexBatchSampler(len(ds), 4, seed=1)]
+    loader = make_loader(ds, 4, shuffle=True, num_workers=workers, seed=1)
     it = iter(loader)
     first = next(it)
     kept_view = first["pointmap"]["wrist"][1:3]  # a view outlives its batch dict
     kept_np = first["rgb"]["head"].numpy()
-    ring = loader._ring
+    ring = loader._ring or loader._local_ring
     del first
     assert ring.leased == 1
     for i, b in enumerate(it, start=1):
@@ -443,12 +450,25 @@ def test_loader_abandoned_pass_and_worker_errors(stores: dict, monkeypatch) -> N
     assert loader._ring.free == loader._ring.num_slots
     loader.close()
 
-    def broken(self, indices, epoch=None, *, out=None):
-        raise ValueError("boom in get_batch")
+    main, real = os.getpid(), GeoHATDataset.get_batch
 
-    monkeypatch.setattr(GeoHATDataset, "get_batch", broken)  # forked workers inherit it
-    with pytest.raises(RuntimeError, match="boom in get_batch"):
-        next(iter(make_loader(ds, 8, shuffle=False, num_workers=1)))
+    def broken_in_workers(self, indices, epoch=None, *, out=None):
+        if os.getpid() != main:
+            raise ValueError("boom in get_batch")
+        return real(self, indices, epoch, out=out)
+
+    monkeypatch.setattr(GeoHATDataset, "get_batch", broken_in_workers)  # forked workers too
+    with pytest.raises(RuntimeError, match="(?s)worker failed.*boom in get_batch"):
+        list(make_loader(ds, 8, shuffle=False, num_workers=1))
+
+    def broken(self, indices, epoch=None, *, out=None):
+        raise ValueError("boom everywhere")
+
+    monkeypatch.setattr(GeoHATDataset, "get_batch", broken)
+    loader = make_loader(ds, 8, shuffle=False, num_workers=1)
+    with pytest.raises((RuntimeError, ValueError), match="boom everywhere"):
+        next(iter(loader))
+    loader.close()
 
 
 def test_mmap_cache_created_once_and_reused(stores: dict, tmp_path: Path,
