@@ -26,6 +26,8 @@ import math
 import mmap
 import multiprocessing as mp
 import os
+import select
+import struct
 import tempfile
 import threading
 import traceback
@@ -41,8 +43,6 @@ __all__ = ["BatchRing", "GeoHATLoader"]
 
 _PAGE = mmap.PAGESIZE
 _ALIGN = 64
-# Batches the main process may build itself while it waits for the workers (GeoHATLoader).
-_LOCAL_AHEAD = 2
 # madvise(MADV_POPULATE_WRITE) (Linux >= 5.14): fault a mapping's pages in with one call.
 _MADV_POPULATE_WRITE = getattr(mmap, "MADV_POPULATE_WRITE", 23)
 
@@ -90,12 +90,15 @@ class BatchRing:
             raise ValueError(f"num_slots must be >= 1, got {num_slots}")
         self.layout = layout
         self.num_slots = int(num_slots)
-        self._entries: list[tuple[tuple[str, ...], tuple[int, ...], torch.dtype, int]] = []
+        # (path, shape, numpy dtype, offset, bytes) of each tensor of a slot
+        self._entries: list[tuple[tuple[str, ...], tuple[int, ...], Any, int, int]] = []
         pos = 0
         for path, (shape, dtype) in _flatten(layout):
             pos = _round_up(pos, _ALIGN)
-            self._entries.append((path, tuple(shape), dtype, pos))
-            pos += math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+            np_dtype = np.dtype(_NUMPY_DTYPE[dtype])
+            nbytes = math.prod(shape) * np_dtype.itemsize
+            self._entries.append((path, tuple(shape), np_dtype, pos, nbytes))
+            pos += nbytes
         self.slot_bytes = _round_up(max(pos, 1), _PAGE)
         size = self.slot_bytes * self.num_slots
         self._tmp: Any = None
@@ -152,9 +155,8 @@ class BatchRing:
     # ------------------------------------------------------------------ views
     def _views(self, base: np.ndarray, n: int | None) -> dict[str, Any]:
         items = []
-        for path, shape, dtype, off in self._entries:
-            nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-            a = base[off : off + nbytes].view(_NUMPY_DTYPE[dtype]).reshape(shape)
+        for path, shape, dtype, off, nbytes in self._entries:
+            a = base[off : off + nbytes].view(dtype).reshape(shape)
             items.append((path, torch.from_numpy(a if n is None else a[:n])))
         return _nest(items)
 
@@ -216,23 +218,28 @@ _NUMPY_DTYPE = {
 
 
 # ------------------------------------------------------------------------------ workers
+_TASK = struct.Struct("<qqq")  # seq, epoch, slot; then the indices as int64
+_RESULT = struct.Struct("<q")  # seq; then an error traceback (utf-8), empty when it worked
+
+
 def _worker_loop(dataset: Any, ring: BatchRing, conn: Any) -> None:
     try:
         torch.set_num_threads(1)
         ring.populate()
         while True:
             try:
-                task = conn.recv()
+                msg = conn.recv_bytes()
             except EOFError:  # the main process is gone
                 return
-            if task is None:
+            if not msg:
                 return
-            seq, epoch, indices, slot = task
+            seq, epoch, slot = _TASK.unpack_from(msg)
+            indices = np.frombuffer(msg, dtype=np.int64, offset=_TASK.size)
             try:
                 dataset.get_batch(indices, epoch=epoch, out=ring.views(slot))
-                conn.send((seq, None))
+                conn.send_bytes(_RESULT.pack(seq))
             except Exception:  # reported to the main process, which raises it
-                conn.send((seq, traceback.format_exc()))
+                conn.send_bytes(_RESULT.pack(seq) + traceback.format_exc().encode())
     except KeyboardInterrupt:
         return
 
@@ -256,45 +263,55 @@ class _Pool:
             raise
         self.load = [0] * num_workers
         self.owner: dict[int, int] = {}  # seq -> worker
+        self._poll = select.poll() if hasattr(select, "poll") else None
+        self._by_fd = {}
+        for w, conn in enumerate(self.conns):
+            self._by_fd[conn.fileno()] = w
+            if self._poll is not None:
+                self._poll.register(conn.fileno(), select.POLLIN)
 
     def submit(self, seq: int, epoch: int, indices: np.ndarray, slot: int) -> None:
         w = min(range(len(self.conns)), key=self.load.__getitem__)
-        self.conns[w].send((seq, epoch, indices, slot))
+        self.conns[w].send_bytes(_TASK.pack(seq, epoch, slot) + indices.tobytes())
         self.load[w] += 1
         self.owner[seq] = w
 
-    def results(self, block: bool = True) -> list[tuple[int, str | None]]:
-        """Finished tasks' (seq, error traceback or None): at least one if `block`, else those
-        ready now; raises if a worker died."""
+    def _ready(self, timeout: float) -> list[int]:
+        if self._poll is None:  # pragma: no cover - no poll(2)
+            return [self.conns.index(c) for c in wait(self.conns, timeout=timeout)]
+        return [self._by_fd[fd] for fd, _ in self._poll.poll(int(timeout * 1000))]
+
+    def _dead(self, w: int) -> RuntimeError:
+        p = self.procs[w]
+        p.join(timeout=1.0)
+        return RuntimeError(
+            f"GeoHATLoader: worker {w} (pid {p.pid}) exited unexpectedly (exit code {p.exitcode})"
+        )
+
+    def results(self) -> list[tuple[int, str | None]]:
+        """At least one finished task's (seq, error traceback or None); raises if a worker
+        died."""
         while True:
-            ready = wait(self.conns, timeout=5.0 if block else 0)
             out = []
-            for conn in ready:
-                w = self.conns.index(conn)
+            for w in self._ready(5.0):
                 try:
-                    seq, err = conn.recv()
+                    msg = self.conns[w].recv_bytes()
                 except EOFError:
-                    p = self.procs[w]
-                    p.join(timeout=1.0)
-                    raise RuntimeError(
-                        f"GeoHATLoader: worker {w} (pid {p.pid}) exited unexpectedly "
-                        f"(exit code {p.exitcode})"
-                    ) from None
+                    raise self._dead(w) from None
+                (seq,) = _RESULT.unpack_from(msg)
+                err = msg[_RESULT.size :].decode() or None
                 self.load[self.owner.pop(seq)] -= 1
                 out.append((seq, err))
-            if out or not block:
+            if out:
                 return out
             for w, p in enumerate(self.procs):
                 if not p.is_alive():
-                    raise RuntimeError(
-                        f"GeoHATLoader: worker {w} (pid {p.pid}) exited unexpectedly "
-                        f"(exit code {p.exitcode})"
-                    )
+                    raise self._dead(w)
 
     def close(self) -> None:
         for conn in self.conns:
             with contextlib.suppress(OSError, ValueError):
-                conn.send(None)
+                conn.send_bytes(b"")
         for p in self.procs:
             p.join(timeout=5.0)
             if p.is_alive():
@@ -402,7 +419,7 @@ class GeoHATLoader:
         if self._ring is None:
             depth = self.num_workers * self.prefetch_factor
             layout = self.dataset.batch_layout(self.batch_size)
-            self._ring = BatchRing(layout, depth + _LOCAL_AHEAD + self.held_batches)
+            self._ring = BatchRing(layout, depth + self.held_batches)
         if self._pool is None:
             self._pool = _Pool(
                 self.dataset, self._ring, self.num_workers, self.multiprocessing_context
@@ -426,7 +443,6 @@ class GeoHATLoader:
         batches = iter(self.sampler)
         pending: dict[int, tuple[int, int]] = {}  # seq -> (slot, n): not handed out yet
         done: dict[int, str | None] = {}  # seq -> error (None: the slot holds the batch)
-        local: set[int] = set()  # seqs built here, waiting for their turn
         sent = got = 0
         exhausted = False
 
@@ -449,7 +465,7 @@ class GeoHATLoader:
 
         try:
             while True:
-                while len(pending) - len(local) < depth:
+                while len(pending) < depth:
                     item = take()
                     if item is None:
                         break
@@ -460,29 +476,9 @@ class GeoHATLoader:
                 if got == sent:
                     return
                 while got not in done:
-                    ready = pool.results(block=False)
-                    if ready:
-                        done.update(ready)
-                        continue
-                    # Nothing ready: rather than wait, build the next batch here (the workers
-                    # stay busy with theirs), so no worker count is slower than in process.
-                    item = take() if len(local) < _LOCAL_AHEAD else None
-                    if item is None:
-                        done.update(pool.results())
-                        continue
-                    slot = ring.acquire()
-                    try:
-                        self.dataset.get_batch(item[1], epoch=item[0], out=ring.views(slot))
-                    except BaseException:
-                        ring.release(slot)
-                        raise
-                    pending[sent] = (slot, len(item[1]))
-                    done[sent] = None
-                    local.add(sent)
-                    sent += 1
+                    done.update(pool.results())
                 err = done.pop(got)
                 slot, n = pending.pop(got)
-                local.discard(got)
                 got += 1
                 if err is not None:
                     ring.release(slot)
