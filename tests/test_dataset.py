@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -511,6 +512,22 @@ def test_mmap_cache_key_follows_commits(tmp_path: Path, emb: Embodiment) -> None
     ds = GeoHATDataset(path, split="all", cache="mmap", cache_dir=cache, cameras=["head"])
     assert len(ds) == 12 and len([d for d in cache.iterdir() if d.is_dir()]) == 2
     assert ds.cameras == ["head"] and set(ds.get_batch([0])["rgb"]) == {"head"}
+
+
+def test_mmap_cache_invalidated_by_a_rewritten_store(tmp_path: Path, emb: Embodiment) -> None:
+    """The same path and episode lengths, other content: the second start must not be served
+    the first store's cache, and an unchanged store's second start reads no chunk."""
+    path = _write(tmp_path / "same.zarr", emb, (6, 7), 40)
+    cache = tmp_path / "cache"
+    kw = {"split": "all", "cache_dir": cache, "cameras": ["head"], "random_crop": False}
+    GeoHATDataset(path, cache="mmap", **kw)
+    idx = np.arange(13)
+    shutil.rmtree(path)
+    _write(path, emb, (6, 7), 70)  # rewritten in place: same lengths, other frames
+    ram = GeoHATDataset(path, cache="ram", **kw).get_batch(idx)
+    second = GeoHATDataset(path, cache="mmap", **kw)
+    _assert_trees_equal(second.get_batch(idx), ram)
+    assert len([d for d in cache.iterdir() if d.is_dir()]) == 2
 
 
 @pytest.mark.parametrize("cache", ["mmap", "ram"])

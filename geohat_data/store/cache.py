@@ -181,11 +181,38 @@ def read_runs(
     return out
 
 
+def _file_stamps(folder: Path) -> list[str]:
+    """(relative name, inode, size, mtime ns) of every file under `folder`, sorted."""
+    out = []
+    for f in sorted(folder.rglob("*")):
+        with contextlib.suppress(OSError):
+            st = f.stat()
+            if f.is_file():
+                out.append(f"{f.relative_to(folder)}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}")
+    return out
+
+
+def store_fingerprint(store: DatasetStore) -> str:
+    """The commit state of `store`: its path, its episode ends, and the files (inode, size,
+    modification time) of `meta/episode_ends` and of the root metadata. Every commit rewrites
+    the episode_ends chunk, and a store deleted and written again, or replaced by a rebuilt one,
+    has new files there, so a cache keyed on this is never served for other content."""
+    ends = np.ascontiguousarray(store.episode_ends, dtype=np.int64)
+    h = hashlib.sha1()
+    h.update(str(store.path.resolve()).encode())
+    h.update(ends.tobytes())
+    for stamp in _file_stamps(store.path / "meta" / "episode_ends"):
+        h.update(stamp.encode())
+    with contextlib.suppress(OSError):
+        st = (store.path / "zarr.json").stat()
+        h.update(f"{st.st_ino}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:16]
+
+
 def cache_path(cache_dir: Path, store: DatasetStore, key: str) -> Path:
-    """The .npy file of data/<key> of `store`: named after the store's path and its committed
-    length, so a store that grows gets a new file."""
-    ident = f"{store.path.resolve()}|steps={store.num_steps}|episodes={store.num_episodes}"
-    digest = hashlib.sha1(ident.encode()).hexdigest()[:16]
+    """The .npy file of data/<key> of `store`: in a folder named after the store and its commit
+    state (`store_fingerprint`), so a store that grows or is rewritten gets new files."""
+    digest = store_fingerprint(store)
     return cache_dir / f"{store.path.name}-{digest}" / (key.replace("/", "__") + ".npy")
 
 
