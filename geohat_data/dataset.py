@@ -710,6 +710,7 @@ def make_loader(
     persistent_workers: bool = False,
     prefetch_factor: int | None = None,
     multiprocessing_context: str | None = None,
+    main_builds: bool | None = None,
 ) -> GeoHATLoader:
     """A loader of whole batches built by `dataset.get_batch` (no per-sample `__getitem__`, no
     collate): in this process, or in `num_workers` processes writing into shared-memory batch
@@ -730,4 +731,5 @@ def make_loader(
         persistent_workers=persistent_workers,
         prefetch_factor=prefetch_factor,
         multiprocessing_context=multiprocessing_context,
+        main_builds=main_builds,
     )

@@ -45,6 +45,8 @@ _PAGE = mmap.PAGESIZE
 _ALIGN = 64
 # madvise(MADV_POPULATE_WRITE) (Linux >= 5.14): fault a mapping's pages in with one call.
 _MADV_POPULATE_WRITE = getattr(mmap, "MADV_POPULATE_WRITE", 23)
+# Batches the main process may have built ahead of its turn while it waited for the workers.
+_LOCAL_AHEAD = 1
 
 Layout = dict[str, Any]  # nested {key: (shape, torch dtype)} as GeoHATDataset.batch_layout
 
@@ -217,6 +219,14 @@ _NUMPY_DTYPE = {
 }
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity: taskset, cgroups, SLURM)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return os.cpu_count() or 1
+
+
 # ------------------------------------------------------------------------------ workers
 _TASK = struct.Struct("<qqq")  # seq, epoch, slot; then the indices as int64
 _RESULT = struct.Struct("<q")  # seq; then an error traceback (utf-8), empty when it worked
@@ -288,12 +298,12 @@ class _Pool:
             f"GeoHATLoader: worker {w} (pid {p.pid}) exited unexpectedly (exit code {p.exitcode})"
         )
 
-    def results(self) -> list[tuple[int, str | None]]:
-        """At least one finished task's (seq, error traceback or None); raises if a worker
-        died."""
+    def results(self, block: bool = True) -> list[tuple[int, str | None]]:
+        """Finished tasks' (seq, error traceback or None): at least one if `block`, else those
+        ready now; raises if a worker died."""
         while True:
             out = []
-            for w in self._ready(5.0):
+            for w in self._ready(5.0 if block else 0.0):
                 try:
                     msg = self.conns[w].recv_bytes()
                 except EOFError:
@@ -302,7 +312,7 @@ class _Pool:
                 err = msg[_RESULT.size :].decode() or None
                 self.load[self.owner.pop(seq)] -= 1
                 out.append((seq, err))
-            if out:
+            if out or not block:
                 return out
             for w, p in enumerate(self.procs):
                 if not p.is_alive():
@@ -340,6 +350,9 @@ class GeoHATLoader:
     started for each pass and stopped at its end). prefetch_factor: batches in flight per
     worker. held_batches: batches handed out as slot views at a time (more are copies).
     pin_memory: hand out page-locked copies (CUDA only; the slot is reused at once).
+    main_builds: whether this process builds the next batch itself (into a slot too) when it
+    would otherwise wait for a worker, at most one ahead of its turn; None: when it has a CPU
+    the workers leave free (num_workers < usable CPUs), so one worker is not slower than none.
     """
 
     def __init__(
@@ -353,6 +366,7 @@ class GeoHATLoader:
         prefetch_factor: int | None = None,
         multiprocessing_context: Any = None,
         held_batches: int = 4,
+        main_builds: bool | None = None,
     ) -> None:
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
@@ -367,6 +381,7 @@ class GeoHATLoader:
             raise ValueError(f"prefetch_factor must be >= 1, got {prefetch_factor}")
         self.multiprocessing_context = multiprocessing_context
         self.held_batches = int(held_batches)
+        self.main_builds = main_builds
         self._ring: BatchRing | None = None
         self._local_ring: BatchRing | None = None
         self._pool: _Pool | None = None
@@ -419,7 +434,7 @@ class GeoHATLoader:
         if self._ring is None:
             depth = self.num_workers * self.prefetch_factor
             layout = self.dataset.batch_layout(self.batch_size)
-            self._ring = BatchRing(layout, depth + self.held_batches)
+            self._ring = BatchRing(layout, depth + _LOCAL_AHEAD + self.held_batches)
         if self._pool is None:
             self._pool = _Pool(
                 self.dataset, self._ring, self.num_workers, self.multiprocessing_context
@@ -463,9 +478,11 @@ class GeoHATLoader:
                 )
             return int(epoch), indices
 
+        help_out = self._main_builds()
+        local: set[int] = set()  # seqs built here, waiting for their turn
         try:
             while True:
-                while len(pending) < depth:
+                while len(pending) - len(local) < depth:
                     item = take()
                     if item is None:
                         break
@@ -476,9 +493,29 @@ class GeoHATLoader:
                 if got == sent:
                     return
                 while got not in done:
-                    done.update(pool.results())
+                    ready = pool.results(block=not help_out or len(local) >= _LOCAL_AHEAD)
+                    if ready:
+                        done.update(ready)
+                        continue
+                    # Nothing ready and a CPU to spare: build the next batch here rather than
+                    # wait (the workers keep theirs), so one worker is not slower than none.
+                    item = take()
+                    if item is None:
+                        help_out = False
+                        continue
+                    slot = ring.acquire()
+                    try:
+                        self.dataset.get_batch(item[1], epoch=item[0], out=ring.views(slot))
+                    except BaseException:
+                        ring.release(slot)
+                        raise
+                    pending[sent] = (slot, len(item[1]))
+                    done[sent] = None
+                    local.add(sent)
+                    sent += 1
                 err = done.pop(got)
                 slot, n = pending.pop(got)
+                local.discard(got)
                 got += 1
                 if err is not None:
                     ring.release(slot)
@@ -504,6 +541,12 @@ class GeoHATLoader:
         pending.clear()
         if not self.persistent_workers:
             self._close_pool()
+
+    def _main_builds(self) -> bool:
+        """Whether this process builds batches itself while it waits for the workers."""
+        if self.main_builds is not None:
+            return bool(self.main_builds)
+        return self.num_workers < usable_cpus()
 
     def _close_pool(self) -> None:
         if self._pool is not None:

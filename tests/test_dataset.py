@@ -390,14 +390,16 @@ def test_get_batch_into_preallocated_out(stores: dict) -> None:
             tr.get_batch(np.arange(17), out=out)
 
 
-@pytest.mark.parametrize("workers", [1, 3])
-def test_loader_workers_equal_in_process(stores: dict, workers: int) -> None:
-    """Any worker count, persistent workers over several passes, a partial last batch: the
-    batches of the in-process loader, pass for pass."""
+@pytest.mark.parametrize(("workers", "main_builds"), [(1, None), (1, True), (3, False)])
+def test_loader_workers_equal_in_process(stores: dict, workers: int,
+                                         main_builds: bool | None) -> None:
+    """Any worker count, with or without batches built by the main process while it waits,
+    persistent workers over several passes, a partial last batch: the batches of the
+    in-process loader, pass for pass."""
     ds = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2)
     ref = make_loader(ds, 10, shuffle=True, num_workers=0, seed=2)
     loader = make_loader(ds, 10, shuffle=True, num_workers=workers, seed=2,
-                         persistent_workers=True, prefetch_factor=1)
+                         persistent_workers=True, prefetch_factor=1, main_builds=main_builds)
     assert len(loader) == len(ref) == -(-len(ds) // 10) and len(ds) % 10
     for _ in range(2):
         want = [ref_b for ref_b in ref]
