@@ -319,8 +319,9 @@ def test_chunk_decoder_reads_what_zarr_reads(tmp_path: Path, emb: Embodiment) ->
     store = open_store(path)
     assert not (path / "data/wrist/pointmap_valid/c/5/0/0").exists()
     keys = [k for k in store.arrays if not k.endswith("intrinsic_cv")]
-    for key in keys:
-        assert ChunkDecoder.for_array(store.arrays[key]) is not None, key
+    for key in keys:  # the default layout ends every chain in crc32c: checked, then decoded
+        dec = ChunkDecoder.for_array(store.arrays[key])
+        assert dec is not None and dec.checksum, key
     n = store.num_steps
     for a, b in [(0, n), (3, 17), (15, 16), (20, n - 1)]:
         for key in keys:
@@ -345,6 +346,7 @@ def test_chunk_decoder_reads_what_zarr_reads(tmp_path: Path, emb: Embodiment) ->
         arr[:] = x
         assert ChunkDecoder.for_array(arr) is None
     other = DatasetStore.__new__(DatasetStore)  # just the arrays and their committed length
+    other.path = tmp_path / "other.zarr"
     other.arrays = {"zstd": group["zstd"], "sharded": group["sharded"]}
     other.episode_ends = np.array([40])
     for key in other.arrays:

@@ -227,6 +227,42 @@ def test_flipped_bytes_in_an_rgb_chunk_fail_the_read_and_deep_validate(store3: P
     assert "episode 1" in text
 
 
+def test_training_load_checks_every_chunk(store3: Path, tmp_path: Path) -> None:
+    """GeoHATDataset decodes chunks itself (store/chunks.py ChunkDecoder, not zarr): an intact
+    checksummed store loads exactly what zarr reads; two flipped bytes in an RGB chunk fail
+    the load, RAM or mmap cache, naming the array, the chunk, its file and the episode."""
+    from geohat_data.dataset import GeoHATDataset
+    from geohat_data.store import cache
+    from geohat_data.store.chunks import ChunkDecoder
+
+    store = open_store(store3)
+    for key, arr in store.arrays.items():
+        assert has_checksums(arr), key
+        dec = ChunkDecoder.for_array(arr)
+        if key.endswith("intrinsic_cv"):
+            continue
+        assert dec is not None and dec.checksum, key
+        ref = store.read(key)
+        order = cache.held_order(key)
+        ref = np.ascontiguousarray(ref.transpose(order) if order else ref)
+        out = np.empty_like(ref)
+        cache.load_rows([(store, key, 0, store.num_steps, out)], threads=2)
+        assert np.array_equal(out.view(np.uint8), ref.view(np.uint8)), key
+
+    _flip_two_bytes(store3 / "data/head/rgb/c/2/0/0/0")  # rows 32-47: episode 1 only
+    pattern = (
+        r"data/head/rgb chunk 2 \(rows 32-47, file data/head/rgb/c/2/0/0/0\): crc32c checksum "
+        r"mismatch.*episode 1\b"
+    )
+    for kw in ({"cache": "ram"}, {"cache": "mmap", "cache_dir": tmp_path / "cache"}):
+        with pytest.raises(CorruptChunkError, match=pattern) as info:
+            GeoHATDataset(store3, split="all", progress=False, **kw)
+        assert info.value.bad.episodes == [1] and str(store3) in str(info.value)
+    assert not list((tmp_path / "cache").rglob("*.npy"))  # no cache file of damaged data
+    # the undamaged camera still loads
+    assert len(GeoHATDataset(store3, split="all", cameras=["wrist"], progress=False)) == 90
+
+
 def test_deep_validate_lists_every_damaged_chunk_with_its_episodes(store3: Path) -> None:
     _flip_two_bytes(store3 / "data/wrist/pointmap/c/1/0/0/0")  # rows 16-31: episodes 0 and 1
     _flip_two_bytes(store3 / "data/state/c/0/0")  # rows 0-89: every episode

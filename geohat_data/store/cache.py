@@ -5,7 +5,9 @@ worker and every later run shares the same pages).
 Both decode the stores' chunks on a thread pool straight into the final arrays
 (`chunks.ChunkDecoder`: file reads, blosc and numpy release the GIL), RGB already channel-first
 (as it is stored), so a batch of crops is (B, 3, C, C); arrays whose codecs the decoder does not
-know are read through zarr in chunk-aligned blocks of about 64 MB instead.
+know are read through zarr in chunk-aligned blocks of about 64 MB instead. Either way a damaged
+chunk (a crc32c mismatch, or bytes that do not decode) raises `integrity.CorruptChunkError`
+naming the store, the array, the chunk and the episodes it holds.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from geohat_data.store.chunks import ChunkDecoder
+from geohat_data.store.integrity import CorruptChunkError, episodes_of_rows
 from geohat_data.store.reader import DatasetStore
 
 CACHE_DIR_ENV = "GEOHAT_CACHE_DIR"
@@ -89,22 +92,39 @@ def _zarr_read(store: DatasetStore, key: str, a: int, b: int, out: np.ndarray) -
         pos = stop
 
 
+def _naming_episodes(store: DatasetStore, fn: Callable[[], None]) -> Callable[[], None]:
+    """`fn`, whose CorruptChunkError also names the store and the episodes the chunk holds."""
+
+    def run() -> None:
+        try:
+            fn()
+        except CorruptChunkError as exc:
+            bad = exc.bad
+            if not bad.episodes:
+                bad.episodes = episodes_of_rows(store.episode_ends, bad.rows)
+            raise CorruptChunkError(store.path, bad) from exc
+
+    return run
+
+
 def _tasks(job: Job) -> list[tuple[Callable[[], None], int]]:
     """(decode call, bytes) per chunk of a job (one zarr read where there is no decoder)."""
     store, key, a, b, out = job
     step = _step_bytes(store, key)
     dec = ChunkDecoder.for_array(store.arrays[key])
     if dec is None:
-        return [(lambda: _zarr_read(store, key, a, b, out), (b - a) * step)]
+        read = _naming_episodes(store, lambda: _zarr_read(store, key, a, b, out))
+        return [(read, (b - a) * step)]
     c, order = dec.chunk_steps, held_order(key)
     tasks = []
     lo = a
     while lo < b:
         hi = min(b, (lo // c + 1) * c)
         dst = out[lo - a : hi - a]
-        tasks.append(
-            ((lambda lo=lo, hi=hi, dst=dst: dec.decode_into(lo, hi, dst, order)), (hi - lo) * step)
+        fn = _naming_episodes(
+            store, lambda lo=lo, hi=hi, dst=dst: dec.decode_into(lo, hi, dst, order)
         )
+        tasks.append((fn, (hi - lo) * step))
         lo = hi
     return tasks
 

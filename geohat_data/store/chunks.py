@@ -30,6 +30,14 @@ from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import LocalStore
 
+from geohat_data.store.integrity import (
+    CHECKSUM_MISMATCH,
+    BadChunk,
+    CorruptChunkError,
+    chunk_file,
+    failure_reason,
+)
+
 
 class ChunkEncoder:
     """Encodes and stores one array's chunks along axis 0 (the step axis)."""
@@ -234,7 +242,12 @@ class ChunkDecoder:
     the calls zarr's codec pipeline makes with the same codec objects, in reverse order, without
     its per-chunk event-loop hops, writing the last stage straight into the destination where
     the layout allows. Decoding chunks on a thread pool runs them in parallel (file reads,
-    blosc and numpy release the GIL). Missing chunks read as the fill value, as in zarr."""
+    blosc and numpy release the GIL). Missing chunks read as the fill value, as in zarr.
+
+    A chain ending in zarr's crc32c codec is checked as zarr checks it (the CRC-32C of the rest
+    of the chunk, little-endian in its last 4 bytes); a mismatch, or a chunk that does not
+    decode, raises `integrity.CorruptChunkError` naming the array, the chunk and its file.
+    """
 
     def __init__(
         self,
@@ -244,6 +257,7 @@ class ChunkDecoder:
         stage_dtype: np.dtype,
         compressors: list[Any],
         root: Path,
+        checksum: bool = False,
     ) -> None:
         self.array = array
         self.chunk_steps = int(array.chunks[0])
@@ -252,6 +266,7 @@ class ChunkDecoder:
         self.filters = filters  # encode order: (kind, numcodecs codec, fast parameter)
         self.stage_dtype = stage_dtype  # dtype the bytes codec sees
         self.compressors = compressors  # encode order
+        self.checksum = checksum  # the chain ends in crc32c
         self.chunk_shape = tuple(int(c) for c in array.chunks)
         self.stored_shape = tuple(self.chunk_shape[i] for i in order) if order else self.chunk_shape
         self.items = int(np.prod(self.chunk_shape))
@@ -265,7 +280,7 @@ class ChunkDecoder:
     def for_array(cls, array: zarr.Array) -> ChunkDecoder | None:
         """A decoder, or None where zarr must read: sharding, chunks that split a step, a store
         other than a LocalStore, codecs other than transpose / numcodecs delta and fixed-scale
-        filters / bytes / Blosc / numcodecs compressors."""
+        filters / bytes / Blosc / numcodecs compressors / a final crc32c."""
         meta = array.metadata
         if getattr(meta, "zarr_format", None) != 3 or array.shards is not None:
             return None
@@ -280,9 +295,14 @@ class ChunkDecoder:
         compressors: list[Any] = []
         dtype = np.dtype(array.dtype)
         stage = None
+        checksum = False
         for codec in meta.codecs:
             numcodec = getattr(codec, "_codec", None)
-            if isinstance(codec, TransposeCodec):
+            if checksum:  # a codec after crc32c: its checksum covers other bytes
+                return None
+            if isinstance(codec, Crc32cCodec):
+                checksum = True
+            elif isinstance(codec, TransposeCodec):
                 if filters or order is not None:
                     return None
                 order = tuple(int(i) for i in codec.order)
@@ -305,7 +325,7 @@ class ChunkDecoder:
                 return None
         if stage is None:
             return None
-        return cls(array, order, filters, stage, compressors, root)
+        return cls(array, order, filters, stage, compressors, root, checksum)
 
     def _permutation(self, held: tuple[int, ...] | None) -> tuple[int, ...]:
         """Stored axes in the order of the destination's axes (`held`: the destination's axes
@@ -337,6 +357,28 @@ class ChunkDecoder:
         if raw is None:  # never written: all fill value
             dst[...] = self.fill
             return
+        data: Any = raw
+        if self.checksum:
+            body = memoryview(raw)[:-4]
+            if len(raw) < 4 or google_crc32c.value(body) != int.from_bytes(raw[-4:], "little"):
+                raise self._corrupt(k, CHECKSUM_MISMATCH)
+            data = body
+        try:
+            self._decode(data, r0, r1, dst, held)
+        except Exception as exc:  # a codec fails in its own way per kind of damage
+            raise self._corrupt(k, failure_reason(exc)) from exc
+
+    def _corrupt(self, k: int, reason: str) -> CorruptChunkError:
+        c = self.chunk_steps
+        rows = (k * c, min((k + 1) * c, int(self.array.shape[0])))
+        bad = BadChunk(self.array.path, k, rows, chunk_file(self.array, k), reason)
+        return CorruptChunkError(self._root, bad)
+
+    def _decode(
+        self, data: Any, r0: int, r1: int, dst: np.ndarray, held: tuple[int, ...] | None
+    ) -> None:
+        """Rows [r0, r1) of the chunk whose stored bytes (checksum removed) are `data`."""
+        c = self.chunk_steps
         perm = self._permutation(held)
         last_dtype = np.dtype(self.filters[0][1].dtype) if self.filters else self.stage_dtype
         direct = (
@@ -348,7 +390,6 @@ class ChunkDecoder:
         )
         final = dst.reshape(-1) if direct else None
         # bytes-bytes codecs, last applied first
-        data: Any = raw
         for comp in reversed(self.compressors[1:]):
             data = comp.decode(data)
         n_stage = self.items

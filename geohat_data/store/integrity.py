@@ -73,10 +73,14 @@ def _band(arr: zarr.Array) -> int:
     return int(arr.shards[0] if arr.shards else arr.chunks[0])
 
 
-def _reason(exc: BaseException) -> str:
+CHECKSUM_MISMATCH = "crc32c checksum mismatch: its bytes on disk changed since they were written"
+
+
+def failure_reason(exc: BaseException) -> str:
+    """What a failed read of a chunk means, from the exception it raised."""
     text = str(exc)
     if "checksum" in text.lower():
-        return "crc32c checksum mismatch: its bytes on disk changed since they were written"
+        return CHECKSUM_MISMATCH
     return f"does not decode ({type(exc).__name__}: {text[:160]})"
 
 
@@ -95,7 +99,9 @@ def find_bad_chunks(arr: zarr.Array, start: int, stop: int) -> list[BadChunk]:
         try:
             arr[a:b]
         except Exception as exc:  # a codec fails in its own way per kind of damage
-            bad.append(BadChunk(arr.path, chunk, (a, b), chunk_file(arr, chunk), _reason(exc)))
+            bad.append(
+                BadChunk(arr.path, chunk, (a, b), chunk_file(arr, chunk), failure_reason(exc))
+            )
     return bad
 
 
