@@ -79,7 +79,10 @@ class TrainingConfig:
     val_every_steps: int = 1000
     checkpoint_every_steps: int = 1000
     log_every_steps: int = 50
-    num_workers: int = 2
+    # One worker hides batch building behind the training step (bench/bench_loader.py: 1.5-1.9x
+    # over in-process with a 10 ms step, 2 workers no better on 2 CPUs); the main process builds
+    # batches itself whenever that worker falls behind and a CPU is free.
+    num_workers: int = 1
     data: DatasetConfig = field(default_factory=_training_data_default)
 
     def __post_init__(self) -> None:

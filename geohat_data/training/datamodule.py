@@ -108,7 +108,7 @@ class GeoHATDataModule(pl.LightningDataModule):
         *,
         batch_size: int = 64,
         val_batch_size: int | None = None,
-        num_workers: int = 2,
+        num_workers: int = 1,
         cache: Literal["auto", "ram", "mmap"] = "auto",
         progress: bool | None = None,
         **data_overrides: Any,
