@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,13 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from geohat_data.dataset import GeoHATDataset, Normalizer, make_loader, pooled_stats
+from geohat_data.dataset import (
+    GeoHATDataset,
+    IndexBatchSampler,
+    Normalizer,
+    make_loader,
+    pooled_stats,
+)
 from geohat_data.embodiment import Embodiment
 from geohat_data.store.reader import DatasetStore, open_store
 from geohat_data.store.writer import EpisodeWriter
@@ -254,7 +261,7 @@ def test_rgb_float(stores: dict, ds_all: GeoHATDataset) -> None:
     idx = np.arange(0, len(f), 7)
     x, u = f.get_batch(idx)["rgb"]["wrist"], ds_all.get_batch(idx)["rgb"]["wrist"]
     assert x.dtype == torch.float32 and float(x.min()) >= 0.0 and float(x.max()) <= 1.0
-    torch.testing.assert_close(x, u.float() / 255.0)
+    assert torch.equal(x, torch.div(u, 255.0))  # bit for bit, as before it was vectorized
 
 
 def test_depth_perturbations(stores: dict, ds_all: GeoHATDataset) -> None:
@@ -349,8 +356,9 @@ def _collect(loader) -> list[dict]:
 def test_dataloader_workers(stores: dict) -> None:
     tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.2)
     ref = _collect(make_loader(tr, 8, shuffle=True, num_workers=0, seed=5))
+    # every batch kept: the first held_batches are slot views, the rest copies
     got = _collect(make_loader(tr, 8, shuffle=True, num_workers=2, seed=5))
-    assert len(ref) == len(got) == -(-len(tr) // 8)
+    assert len(ref) == len(got) == -(-len(tr) // 8) > 4
     for a, b in zip(ref, got, strict=True):
         _assert_trees_equal(a, b)
     seen = sorted(zip(torch.cat([b["episode"] for b in got]).tolist(),
@@ -364,6 +372,106 @@ def test_dataloader_workers(stores: dict) -> None:
     plain = DataLoader(tr, batch_size=8, shuffle=False, num_workers=2)
     first = next(iter(plain))
     _assert_trees_equal(first, tr.get_batch(np.arange(8)))
+
+
+def test_get_batch_into_preallocated_out(stores: dict) -> None:
+    for rgb_dtype in ("uint8", "float32"):
+        tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.2, rgb_dtype=rgb_dtype,
+                           depth_noise_sigma_mm=20.0, depth_dropout_fraction=0.1)
+        layout = tr.batch_layout(16)
+        out = {k: ({c: torch.full(v[0], 7, dtype=v[1]) for c, v in d.items()} if isinstance(d, dict)
+                   else torch.full(d[0], 7, dtype=d[1])) for k, d in layout.items()}
+        idx = np.array([3, 0, len(tr) - 1, 5, 9])
+        got = tr.get_batch(idx, epoch=2, out=out)
+        _assert_trees_equal(got, tr.get_batch(idx, epoch=2))
+        assert got["pointmap"]["head"].data_ptr() == out["pointmap"]["head"].data_ptr()
+        assert torch.all(out["step"][len(idx):] == 7)  # rows past the batch untouched
+        with pytest.raises(ValueError, match="out"):
+            tr.get_batch(np.arange(17), out=out)
+
+
+@pytest.mark.parametrize(("workers", "main_builds"), [(1, None), (1, True), (3, False)])
+def test_loader_workers_equal_in_process(stores: dict, workers: int,
+                                         main_builds: bool | None) -> None:
+    """Any worker count, with or without batches built by the main process while it waits,
+    persistent workers over several passes, a partial last batch: the batches of the
+    in-process loader, pass for pass."""
+    ds = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2)
+    ref = make_loader(ds, 10, shuffle=True, num_workers=0, seed=2)
+    loader = make_loader(ds, 10, shuffle=True, num_workers=workers, seed=2,
+                         persistent_workers=True, prefetch_factor=1, main_builds=main_builds)
+    assert len(loader) == len(ref) == -(-len(ds) // 10) and len(ds) % 10
+    for _ in range(2):
+        want = [ref_b for ref_b in ref]
+        got = [b for b in loader]
+        assert len(got) == len(want)
+        for a, b in zip(want, got, strict=True):
+            _assert_trees_equal(a, b)
+    pids = [p.pid for p in loader._pool.procs]
+    assert len(pids) == workers and all(p.is_alive() for p in loader._pool.procs)
+    loader.close()
+    assert loader._pool is None
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_loader_slots_are_reused_only_when_released(stores: dict, workers: int) -> None:
+    ds = GeoHATDataset(stores["a"], split="all")
+    ref = [ds.get_batch(idx, epoch=e) for e, idx in IndexBatchSampler(len(ds), 4, seed=1)]
+    loader = make_loader(ds, 4, shuffle=True, num_workers=workers, seed=1)
+    it = iter(loader)
+    first = next(it)
+    kept_view = first["pointmap"]["wrist"][1:3]  # a view outlives its batch dict
+    kept_np = first["rgb"]["head"].numpy()
+    ring = loader._ring or loader._local_ring
+    del first
+    assert ring.leased == 1
+    for i, b in enumerate(it, start=1):
+        _assert_trees_equal(b, ref[i])
+        assert ring.leased <= loader.held_batches
+    del b
+    assert torch.equal(kept_view, ref[0]["pointmap"]["wrist"][1:3])
+    assert np.array_equal(kept_np, ref[0]["rgb"]["head"].numpy())
+    assert ring.leased == 1
+    del kept_view
+    assert ring.leased == 1  # kept_np still views the slot
+    del kept_np
+    assert ring.leased == 0 and ring.free == ring.num_slots
+
+
+def test_loader_abandoned_pass_and_worker_errors(stores: dict, monkeypatch) -> None:
+    ds = GeoHATDataset(stores["a"], split="all")
+    ref = [b for b in make_loader(ds, 8, shuffle=False, num_workers=0)]
+    loader = make_loader(ds, 8, shuffle=False, num_workers=2, persistent_workers=True)
+    it = iter(loader)
+    next(it)
+    again = [b for b in loader]  # a new pass ends the first one, its slots come back
+    with pytest.raises(StopIteration):
+        next(it)
+    for a, b in zip(ref, again, strict=True):
+        _assert_trees_equal(a, b)
+    del again
+    assert loader._ring.free == loader._ring.num_slots
+    loader.close()
+
+    main, real = os.getpid(), GeoHATDataset.get_batch
+
+    def broken_in_workers(self, indices, epoch=None, *, out=None):
+        if os.getpid() != main:
+            raise ValueError("boom in get_batch")
+        return real(self, indices, epoch, out=out)
+
+    monkeypatch.setattr(GeoHATDataset, "get_batch", broken_in_workers)  # forked workers too
+    with pytest.raises(RuntimeError, match="(?s)worker failed.*boom in get_batch"):
+        list(make_loader(ds, 8, shuffle=False, num_workers=1))
+
+    def broken(self, indices, epoch=None, *, out=None):
+        raise ValueError("boom everywhere")
+
+    monkeypatch.setattr(GeoHATDataset, "get_batch", broken)
+    loader = make_loader(ds, 8, shuffle=False, num_workers=1)
+    with pytest.raises((RuntimeError, ValueError), match="boom everywhere"):
+        next(iter(loader))
+    loader.close()
 
 
 def test_mmap_cache_created_once_and_reused(stores: dict, tmp_path: Path,
@@ -406,6 +514,22 @@ def test_mmap_cache_key_follows_commits(tmp_path: Path, emb: Embodiment) -> None
     ds = GeoHATDataset(path, split="all", cache="mmap", cache_dir=cache, cameras=["head"])
     assert len(ds) == 12 and len([d for d in cache.iterdir() if d.is_dir()]) == 2
     assert ds.cameras == ["head"] and set(ds.get_batch([0])["rgb"]) == {"head"}
+
+
+def test_mmap_cache_invalidated_by_a_rewritten_store(tmp_path: Path, emb: Embodiment) -> None:
+    """The same path and episode lengths, other content: the second start must not be served
+    the first store's cache, and an unchanged store's second start reads no chunk."""
+    path = _write(tmp_path / "same.zarr", emb, (6, 7), 40)
+    cache = tmp_path / "cache"
+    kw = {"split": "all", "cache_dir": cache, "cameras": ["head"], "random_crop": False}
+    GeoHATDataset(path, cache="mmap", **kw)
+    idx = np.arange(13)
+    shutil.rmtree(path)
+    _write(path, emb, (6, 7), 70)  # rewritten in place: same lengths, other frames
+    ram = GeoHATDataset(path, cache="ram", **kw).get_batch(idx)
+    second = GeoHATDataset(path, cache="mmap", **kw)
+    _assert_trees_equal(second.get_batch(idx), ram)
+    assert len([d for d in cache.iterdir() if d.is_dir()]) == 2
 
 
 @pytest.mark.parametrize("cache", ["mmap", "ram"])
