@@ -40,7 +40,6 @@ from torch.utils.data import Dataset, Sampler, get_worker_info
 from geohat_data.crops import CROP_SIZE, sample_crop_offsets
 from geohat_data.embodiment import Embodiment
 from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, perturb_pointmap
-from geohat_data.hashing import stable_hash
 from geohat_data.loader import GeoHATLoader
 from geohat_data.normalize import (
     ActionNormalizer,
@@ -50,6 +49,8 @@ from geohat_data.normalize import (
     pooled_stats,
     store_paths,
 )
+from geohat_data.splits import SPLIT_SEED, VAL_FRACTION
+from geohat_data.splits import split_masks as _split_masks
 from geohat_data.store import cache as store_cache
 from geohat_data.store.reader import DatasetStore, open_store
 
@@ -86,8 +87,8 @@ class DatasetConfig:
 
     horizon: int = 16
     split: Literal["train", "val", "all"] = "train"
-    val_fraction: float = 0.1
-    split_seed: int = 0
+    val_fraction: float = VAL_FRACTION
+    split_seed: int = SPLIT_SEED
     crop_size: int = CROP_SIZE
     random_crop: bool | None = None
     rgb_dtype: Literal["uint8", "float32"] = "uint8"
@@ -154,30 +155,6 @@ class DatasetConfig:
 # -------------------------------------------------------------------------------- helpers
 def _tree_map(fn: Callable[[torch.Tensor], torch.Tensor], tree: dict[str, Any]) -> dict[str, Any]:
     return {k: _tree_map(fn, v) if isinstance(v, dict) else fn(v) for k, v in tree.items()}
-
-
-def _split_masks(lengths: Sequence[int], val_fraction: float, split_seed: int) -> list[np.ndarray]:
-    """Per store, a bool mask over its episodes: True = validation.
-
-    Episodes are ranked by a hash of (split_seed, store, episode) rather than by a permutation
-    of range(n), so appending episodes to a store leaves the earlier assignments mostly as they
-    were instead of reshuffling the whole split.
-    """
-    masks, scores = [], []
-    for s, n in enumerate(lengths):
-        score = stable_hash(split_seed, s, np.arange(n))
-        mask = np.zeros(n, dtype=bool)
-        if val_fraction > 0 and n >= 2:
-            n_val = min(n - 1, max(1, round(n * val_fraction)))
-            mask[np.argsort(score, kind="stable")[:n_val]] = True
-        masks.append(mask)
-        scores.append(score)
-    if val_fraction > 0 and sum(lengths) >= 2 and not any(m.any() for m in masks):
-        # Only single-episode stores: still honour "at least one val episode" with the
-        # lowest-scoring one overall.
-        s = int(np.argmin([sc[0] if len(sc) else np.iinfo(np.uint64).max for sc in scores]))
-        masks[s][0] = True
-    return masks
 
 
 def _alloc(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:

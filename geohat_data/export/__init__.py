@@ -1,0 +1,28 @@
+"""Export a store to the formats people train with: one module per format (diffusion_policy,
+robomimic), registered in `common`; `export_store` is the one entry point."""
+
+from geohat_data.export.common import (
+    ExportError,
+    ExportFormat,
+    ExportPlan,
+    ExportReport,
+    export_store,
+    format_names,
+    get_format,
+    parse_cameras,
+    parse_episodes,
+    register_format,
+)
+
+__all__ = [
+    "ExportError",
+    "ExportFormat",
+    "ExportPlan",
+    "ExportReport",
+    "export_store",
+    "format_names",
+    "get_format",
+    "parse_cameras",
+    "parse_episodes",
+    "register_format",
+]
