@@ -13,6 +13,10 @@ import click
 from geohat_data import __version__
 from geohat_data.cli_options import mshab_run_options, ray_options, sim_scene_options
 
+# geohat_data.export's built-in formats (tests/test_export.py checks they agree), listed here so
+# the command line loads without numpy or zarr.
+EXPORT_FORMATS = ("diffusion_policy",)
+
 
 def _fail(message: str, code: int = 2) -> None:
     click.echo(f"error: {message}", err=True)
@@ -651,6 +655,68 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     except (MergeError, StoreError, StoreLockedError) as exc:
         _fail(str(exc))
     click.echo(report.summary())
+
+
+@main.command("export")
+@click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option(
+    "--format",
+    "fmt",
+    required=True,
+    type=click.Choice(EXPORT_FORMATS),
+    help="Target format: diffusion_policy (its ReplayBuffer zarr, format 2).",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Output folder (diffusion_policy, e.g. OUT.zarr); must not exist.",
+)
+@click.option("--episodes", default=None, help="Episodes to export, e.g. 0,2-5 (default: all).")
+@click.option("--cameras", default=None, help="Cameras to export, e.g. head,wrist (default: all).")
+@click.option(
+    "--val-fraction",
+    type=float,
+    default=None,
+    help="Train/val split recorded by formats that have one (default: GeoHATDataset's).",
+)
+@click.option("--split-seed", type=int, default=None, help="Seed of that split.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+def export_cmd(
+    store: Path,
+    fmt: str,
+    out: Path,
+    episodes: str | None,
+    cameras: str | None,
+    val_fraction: float | None,
+    split_seed: int | None,
+    no_progress: bool,
+    as_json: bool,
+) -> None:
+    """Export the dataset at STORE to another training format, written into a temporary
+    sibling of OUT and renamed at the end (an interrupted export leaves no OUT). Prints what
+    was written (keys, shapes, bytes) and what the format could not hold, and where it went."""
+    from geohat_data.export import ExportError, export_store
+    from geohat_data.splits import SPLIT_SEED, VAL_FRACTION
+    from geohat_data.store.reader import StoreError
+
+    try:
+        report = export_store(
+            store,
+            fmt,
+            out,
+            episodes=episodes,
+            cameras=cameras,
+            progress=not no_progress and not as_json,
+            val_fraction=VAL_FRACTION if val_fraction is None else val_fraction,
+            split_seed=SPLIT_SEED if split_seed is None else split_seed,
+        )
+    except (ExportError, StoreError, KeyError, IndexError) as exc:
+        _fail(str(exc))
+    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 
 def _register_training_commands() -> None:

@@ -37,6 +37,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
         ["inspect-bag"],
         ["train"],
         ["evaluate"],
+        ["export"],
     ],
 )
 def test_every_command_has_help(command: list[str]) -> None:

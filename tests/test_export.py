@@ -10,11 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
+from geohat_data.cli import EXPORT_FORMATS, main
 from geohat_data.export import (
     ExportError,
     ExportFormat,
     export_store,
+    format_names,
     parse_episodes,
     register_format,
 )
@@ -88,3 +91,21 @@ def test_interrupted_export_leaves_nothing_that_looks_complete(store: Path, tmp_
     alive.mkdir()
     export_store(store, "toy_npz", out, progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == [alive.name, "toy"]
+
+
+def test_cli_formats_match_registry() -> None:
+    assert sorted(EXPORT_FORMATS) == [f for f in format_names() if f != "toy_npz"]
+
+
+def test_cli_exports_and_errors_name_the_store(store: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o.zarr"
+    args = ["export", str(store), "--format", "diffusion_policy", "-o", str(out)]
+    result = CliRunner().invoke(main, [*args, "--episodes", "0,9"])
+    assert result.exit_code == 2
+    assert f"{store}: episode 9 out of range" in result.output
+    result = CliRunner().invoke(main, [*args, "--cameras", "wrist", "--episodes", "1-2"])
+    assert result.exit_code == 0, result.output
+    assert "2 episodes" in result.output and "data/wrist_rgb" in result.output
+    assert "intrinsics: diffusion_policy has no field for them" in result.output
+    result = CliRunner().invoke(main, [*args, "--no-progress"])
+    assert result.exit_code == 2 and "o.zarr: already exists" in result.output

@@ -33,6 +33,14 @@ class ExportError(ValueError):
 
 
 # ------------------------------------------------------------------------------- the report
+def human_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
+
+
 @dataclass
 class KeyReport:
     """One written key: its full shape over the export, dtype and bytes on disk (compressed)."""
@@ -72,19 +80,20 @@ class ExportReport:
         return out
 
     def summary(self) -> str:
-        mib = 1024 * 1024
         lines = [
             f"{self.out}: {self.format} export of {self.source}: {len(self.episodes)} episodes, "
             f"{self.steps} steps, cameras {', '.join(self.cameras) or '-'}; "
-            f"{self.bytes / mib:.1f} MiB (store {self.source_bytes / mib:.1f} MiB) in "
+            f"{human_bytes(self.bytes)} (the store: {human_bytes(self.source_bytes)}) in "
             f"{self.seconds:.1f} s",
-            "written:",
+            "written (key, dtype, shape, bytes on disk):",
         ]
         width = max((len(k) for k in self.keys), default=0)
         for key, k in self.keys.items():
-            size = f"{k.bytes / mib:9.2f} MiB" if k.bytes else "            -"
+            size = human_bytes(k.bytes) if k.bytes else "-"
             note = f"  ({k.note})" if k.note else ""
-            lines.append(f"  {key:<{width}}  {k.dtype:<8} {str(tuple(k.shape)):<22} {size}{note}")
+            lines.append(
+                f"  {key:<{width}}  {k.dtype:<8} {str(tuple(k.shape)):<20} {size:>10}{note}"
+            )
         if self.left_out:
             lines.append("left out / changed:")
             lines += [f"  {what}: {why}" for what, why in self.left_out]
@@ -211,7 +220,7 @@ class ExportFormat:
 
 _REGISTRY: dict[str, ExportFormat] = {}
 # Built-in formats load on first use, so one format's optional dependencies never block another.
-_BUILTIN: dict[str, str] = {}
+_BUILTIN = {"diffusion_policy": "geohat_data.export.diffusion_policy"}
 
 
 def register_format(fmt: ExportFormat) -> ExportFormat:
