@@ -15,7 +15,7 @@ from geohat_data.cli_options import mshab_run_options, ray_options, sim_scene_op
 
 # geohat_data.export's built-in formats (tests/test_export.py checks they agree), listed here so
 # the command line loads without numpy or zarr.
-EXPORT_FORMATS = ("diffusion_policy",)
+EXPORT_FORMATS = ("diffusion_policy", "robomimic")
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -664,7 +664,8 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     "fmt",
     required=True,
     type=click.Choice(EXPORT_FORMATS),
-    help="Target format: diffusion_policy (its ReplayBuffer zarr, format 2).",
+    help="Target format: diffusion_policy (its ReplayBuffer zarr, format 2) or robomimic "
+    "(one hdf5).",
 )
 @click.option(
     "-o",
@@ -672,7 +673,8 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     "out",
     type=click.Path(path_type=Path),
     required=True,
-    help="Output folder (diffusion_policy, e.g. OUT.zarr); must not exist.",
+    help="Output folder (diffusion_policy, e.g. OUT.zarr) or file (robomimic, e.g. OUT.hdf5); "
+    "must not exist.",
 )
 @click.option("--episodes", default=None, help="Episodes to export, e.g. 0,2-5 (default: all).")
 @click.option("--cameras", default=None, help="Cameras to export, e.g. head,wrist (default: all).")

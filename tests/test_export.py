@@ -109,3 +109,21 @@ def test_cli_exports_and_errors_name_the_store(store: Path, tmp_path: Path) -> N
     assert "intrinsics: diffusion_policy has no field for them" in result.output
     result = CliRunner().invoke(main, [*args, "--no-progress"])
     assert result.exit_code == 2 and "o.zarr: already exists" in result.output
+
+
+def test_cli_robomimic_json(store: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o.hdf5"
+    args = ["export", str(store), "--format", "robomimic", "-o", str(out), "--json"]
+    result = CliRunner().invoke(main, [*args, "--val-fraction", "0.4", "--episodes", "0-3"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["episodes"] == [0, 1, 2, 3] and report["keys"]["mask/valid"]["shape"] == [2]
+    assert out.is_file() and report["bytes"] == out.stat().st_size
+
+
+def test_failed_file_export_leaves_nothing(store: Path, tmp_path: Path) -> None:
+    with pytest.raises(ExportError, match="robomimic: compression must be"):
+        export_store(
+            store, "robomimic", tmp_path / "o.hdf5", progress=False, options={"compression": "x"}
+        )
+    assert list(tmp_path.iterdir()) == []

@@ -220,7 +220,10 @@ class ExportFormat:
 
 _REGISTRY: dict[str, ExportFormat] = {}
 # Built-in formats load on first use, so one format's optional dependencies never block another.
-_BUILTIN = {"diffusion_policy": "geohat_data.export.diffusion_policy"}
+_BUILTIN = {
+    "diffusion_policy": "geohat_data.export.diffusion_policy",
+    "robomimic": "geohat_data.export.robomimic",
+}
 
 
 def register_format(fmt: ExportFormat) -> ExportFormat:
