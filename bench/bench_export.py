@@ -17,7 +17,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from geohat_data.embodiment import Embodiment  # noqa: E402
-from geohat_data.export import export_store  # noqa: E402
+from geohat_data.export import ExportError, export_store  # noqa: E402
 from geohat_data.export.common import ExportPlan, dir_bytes  # noqa: E402
 from geohat_data.store.reader import open_store  # noqa: E402
 from geohat_data.store.writer import EpisodeWriter  # noqa: E402
@@ -28,6 +28,10 @@ VARIANTS = [
     ("diffusion_policy", "diffusion_policy", "dp.zarr", {}),
     ("robomimic", "robomimic", "rm.hdf5", {}),
     ("robomimic next_obs copied", "robomimic", "rm_copy.hdf5", {"next_obs": "copy"}),
+    ("lerobot (AV1, depth FFV1)", "lerobot", "lr_av1", {}),
+    ("lerobot depth HEVC lossless", "lerobot", "lr_hevc", {"depth_codec": "hevc"}),
+    ("lerobot h264 4:4:4", "lerobot", "lr_h264", {"video_codec": "h264"}),
+    ("lerobot --pointmaps", "lerobot", "lr_pm", {"pointmaps": True}),
 ]
 
 
@@ -68,7 +72,11 @@ def main() -> None:
             f"{read_cpu:6.2f} {store_bytes / steps / 1024:9.1f} {1.0:12.2f}"
         )
         for label, fmt, name, options in VARIANTS:
-            report = export_store(store, fmt, work / name, progress=False, options=options)
+            try:
+                report = export_store(store, fmt, work / name, progress=False, options=options)
+            except ExportError as exc:  # e.g. the [export] extra is not installed
+                print(f"{label:<27} skipped: {exc}")
+                continue
             print(
                 f"{label:<27} {steps / report.seconds:8.0f} {report.seconds:7.2f} "
                 f"{report.cpu_seconds:6.2f} {report.bytes / steps / 1024:9.1f} "

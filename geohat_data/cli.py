@@ -15,7 +15,7 @@ from geohat_data.cli_options import mshab_run_options, ray_options, sim_scene_op
 
 # geohat_data.export's built-in formats (tests/test_export.py checks they agree), listed here so
 # the command line loads without numpy or zarr.
-EXPORT_FORMATS = ("diffusion_policy", "robomimic")
+EXPORT_FORMATS = ("lerobot", "diffusion_policy", "robomimic")
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -664,8 +664,8 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     "fmt",
     required=True,
     type=click.Choice(EXPORT_FORMATS),
-    help="Target format: diffusion_policy (its ReplayBuffer zarr, format 2) or robomimic "
-    "(one hdf5).",
+    help="Target format: lerobot (dataset v3.0: parquet + mp4; needs the [export] extra), "
+    "diffusion_policy (its ReplayBuffer zarr, format 2) or robomimic (one hdf5).",
 )
 @click.option(
     "-o",
@@ -673,8 +673,8 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     "out",
     type=click.Path(path_type=Path),
     required=True,
-    help="Output folder (diffusion_policy, e.g. OUT.zarr) or file (robomimic, e.g. OUT.hdf5); "
-    "must not exist.",
+    help="Output folder (lerobot; diffusion_policy, e.g. OUT.zarr) or file (robomimic, e.g. "
+    "OUT.hdf5); must not exist.",
 )
 @click.option("--episodes", default=None, help="Episodes to export, e.g. 0,2-5 (default: all).")
 @click.option("--cameras", default=None, help="Cameras to export, e.g. head,wrist (default: all).")
@@ -685,6 +685,26 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     help="Train/val split recorded by formats that have one (default: GeoHATDataset's).",
 )
 @click.option("--split-seed", type=int, default=None, help="Seed of that split.")
+@click.option(
+    "--pointmaps",
+    is_flag=True,
+    help="lerobot: also write PointMaps and their validity as float / bool features (large).",
+)
+@click.option(
+    "--video-codec",
+    type=click.Choice(["av1", "h264"]),
+    default="av1",
+    show_default=True,
+    help="lerobot: codec of the RGB videos.",
+)
+@click.option(
+    "--depth-codec",
+    type=click.Choice(["ffv1", "hevc"]),
+    default="ffv1",
+    show_default=True,
+    help="lerobot: lossless codec of the 12-bit depth videos (each file is decoded again and "
+    "checked; hevc's lossless mode was measured to alter small frames here).",
+)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 def export_cmd(
@@ -695,6 +715,9 @@ def export_cmd(
     cameras: str | None,
     val_fraction: float | None,
     split_seed: int | None,
+    pointmaps: bool,
+    video_codec: str,
+    depth_codec: str,
     no_progress: bool,
     as_json: bool,
 ) -> None:
@@ -715,6 +738,11 @@ def export_cmd(
             progress=not no_progress and not as_json,
             val_fraction=VAL_FRACTION if val_fraction is None else val_fraction,
             split_seed=SPLIT_SEED if split_seed is None else split_seed,
+            options=(
+                {"pointmaps": pointmaps, "video_codec": video_codec, "depth_codec": depth_codec}
+                if fmt == "lerobot"
+                else {}
+            ),
         )
     except (ExportError, StoreError, KeyError, IndexError) as exc:
         _fail(str(exc))

@@ -69,7 +69,8 @@ class ExportReport:
     def add_key(
         self, key: str, shape: tuple[int, ...], dtype: Any, nbytes: int = 0, note: str = ""
     ) -> None:
-        self.keys[key] = KeyReport([int(s) for s in shape], str(np.dtype(dtype)), int(nbytes), note)
+        kind = "-" if dtype in (None, "") else str(np.dtype(dtype))
+        self.keys[key] = KeyReport([int(s) for s in shape], kind, int(nbytes), note)
 
     def leave_out(self, what: str, reason: str) -> None:
         self.left_out.append((what, reason))
@@ -223,6 +224,7 @@ _REGISTRY: dict[str, ExportFormat] = {}
 _BUILTIN = {
     "diffusion_policy": "geohat_data.export.diffusion_policy",
     "robomimic": "geohat_data.export.robomimic",
+    "lerobot": "geohat_data.export.lerobot",
 }
 
 
