@@ -418,7 +418,7 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
     if depth_codec not in DEPTH_CODECS:
         raise ExportError(f"lerobot: depth_codec must be one of {sorted(DEPTH_CODECS)}")
     with_pointmaps = bool(plan.options.get("pointmaps", False))
-    with_depth = bool(plan.options.get("depth", True))
+    with_depth = True  # the depth map is how the geometry survives without --pointmaps
     store, emb = plan.store, plan.store.embodiment
     fps = Fraction(emb.control_hz).limit_denominator(1000)
     scale = plan.pointmap_scale
