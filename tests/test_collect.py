@@ -307,3 +307,4 @@ def test_commit_queue_is_bounded_so_episodes_never_pile_up() -> None:
     producer.join(timeout=30)
     committer.close()
     assert committed == list(range(6))
+    assert committer.blocked_s >= 0.9  # what collect turns into its "writing was the bottleneck"

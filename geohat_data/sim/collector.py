@@ -476,6 +476,8 @@ class _CommitThread:
 
         self._commit = commit
         self._jobs: queue.Queue[Any] = queue.Queue(maxsize=max_pending)
+        # Seconds `put` waited for room: the writer was the bottleneck that long.
+        self.blocked_s = 0.0
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="episode-commit", daemon=True)
         self._thread.start()
@@ -498,7 +500,12 @@ class _CommitThread:
 
     def put(self, job: Any) -> None:
         self._raise()
-        self._jobs.put(job)
+        try:
+            self._jobs.put_nowait(job)
+        except queue.Full:
+            t0 = time.perf_counter()
+            self._jobs.put(job)
+            self.blocked_s += time.perf_counter() - t0
 
     def close(self) -> None:
         self._jobs.put(_STOP)
@@ -747,6 +754,14 @@ def collect(
                 bar.close()
             report.wall_s = time.perf_counter() - t_start
             report.episodes_per_scene = dict(ledger.per_scene)
+            if committer.blocked_s > 0.1 * report.wall_s:
+                report.warnings.append(
+                    f"writing was the bottleneck: the rollouts waited {committer.blocked_s:.0f} s "
+                    f"({100 * committer.blocked_s / report.wall_s:.0f} % of the run) for "
+                    "episodes to be committed here; with more workers, split the seeds into "
+                    "shards (--shard i --num-shards n, one command per machine) and train on the "
+                    "shard stores together or merge them"
+                )
     return report
 
 
