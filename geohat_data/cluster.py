@@ -211,6 +211,13 @@ def run_actor_pool(
                 except Exception as exc:
                     if not _is_death(exc, ray):
                         raise RuntimeError(f"{what} actor failed to start: {exc}") from exc
+                    replacements += 1
+                    if replacements > options.max_replacements:
+                        raise RuntimeError(
+                            f"{what}: {replacements} actors died; giving up (last: {exc})"
+                        ) from exc
+                    start_actor()  # it died starting (its node went away): start another
+                    yield "lost", {"job": None, "error": f"{type(exc).__name__}: {exc}"}
                     continue
                 hosts[actor] = host
                 yield "ready", payload

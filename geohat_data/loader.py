@@ -372,6 +372,9 @@ class GeoHATLoader:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
         self.dataset = dataset
         self.sampler = sampler
+        # `sampler` yields whole batches: in DataLoader's terms it is the batch sampler (Lightning
+        # reads `batch_sampler` to tell whether a validation loader shuffles).
+        self.batch_sampler = sampler
         self.batch_size = int(sampler.batch_size)
         self.num_workers = int(num_workers)
         self.pin_memory = bool(pin_memory) and torch.cuda.is_available()

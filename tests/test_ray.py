@@ -54,11 +54,11 @@ def spec():
 
 @pytest.fixture(scope="module")
 def local_store(tmp_path_factory: pytest.TempPathFactory, spec) -> Path:
-    """Seeds 0-3 collected in this process: what every Ray run must reproduce."""
+    """Seeds 0-5 collected in this process: what every Ray run must reproduce."""
     from geohat_data.sim.collector import collect
 
     out = tmp_path_factory.mktemp("local") / "local.zarr"
-    collect(spec, out, episodes=4, workers=0, progress=False)
+    collect(spec, out, episodes=6, workers=0, progress=False)
     return out
 
 
@@ -268,7 +268,9 @@ def test_node_removed_mid_run_loses_and_duplicates_nothing(
 
     def run() -> None:
         try:
-            box["report"] = collect(spec, out, episodes=4, progress=False, ray=opts)
+            # Six episodes on two actors: after the first commit both still have seeds to run,
+            # so the removed node takes an episode in flight with it.
+            box["report"] = collect(spec, out, episodes=6, progress=False, ray=opts)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the test thread
             box["error"] = exc
 
@@ -288,5 +290,5 @@ def test_node_removed_mid_run_loses_and_duplicates_nothing(
     assert validate_store(out).ok
     metas = open_store(out).all_episode_meta()
     seeds = [int(m["seed"]) for m in metas]
-    assert sorted(seeds) == [0, 1, 2, 3]  # every episode, exactly once
+    assert sorted(seeds) == [0, 1, 2, 3, 4, 5]  # every episode, exactly once
     _assert_same_episodes(out, local_store)

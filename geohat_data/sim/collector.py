@@ -868,7 +868,11 @@ def _collect_with_workers(
         elif kind == "workers":
             report.workers_alive = payload
         elif kind == "lost":
-            report.warnings.append(f"a worker died; its job {payload['job']} ran again elsewhere")
+            report.warnings.append(
+                "a worker died while starting; another was started"
+                if payload["job"] is None
+                else f"a worker died; its job {payload['job']} ran again elsewhere"
+            )
     return report.expert
 
 
