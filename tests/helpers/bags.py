@@ -5,7 +5,7 @@ aligned depth, camera info) at 30 FPS with stamp jitter, transport latency, drop
 capture-phase offset and optionally a foreign header clock on the wrist camera; follower joint
 states at 150 Hz (names in a shuffled order); leader commands; a separate gripper topic; bursty
 `cmd_vel` Twists; odometry. Formats: ROS1 `.bag` (optionally lz4/bz2 chunks, optionally split),
-ROS2 sqlite3 and ROS2 mcap (optionally zstd compressed).
+ROS2 sqlite3 and ROS2 mcap (zstd per message or per file; MCAP also zstd or lz4 chunks).
 
 Image content encodes the truth: red = frame index (mod 256), green = camera id, blue = a
 left-to-right ramp (so a channel swap is visible); depth is a tilted plane a*Y + Z = z0(t) in
@@ -94,7 +94,8 @@ class BagSpec:
     backwards_stamps: dict[str, tuple[int, ...]] = field(default_factory=dict)
     camera_gap_s: tuple[float, float] | None = None  # (start, duration): both cameras silent
     info_k_change_at: int | None = None  # head camera-info K changes from this message on
-    compression: str | None = None  # ros1: lz4 | bz2; ros2: message | storage | file
+    # ros1: lz4 | bz2 chunks; ros2: message | file (zstd), mcap also storage (zstd chunks) | lz4
+    compression: str | None = None
     split_parts: int = 1  # ROS1 only: parts named <stem>_<timestamp>_<i>.bag
     noise: bool = False  # sensor noise on colour (realistic compression in benchmarks)
     seed: int = 0
@@ -227,9 +228,18 @@ class _Out:
             p = self.path
             w = Writer(p, version=9, storage_plugin=plugin)
             if spec.compression:
-                mode = getattr(CompressionMode, spec.compression.upper())
-                w.set_compression(mode, CompressionFormat.ZSTD)
+                mode = "storage" if spec.compression == "lz4" else spec.compression
+                w.set_compression(getattr(CompressionMode, mode.upper()), CompressionFormat.ZSTD)
         w.open()
+        if not self.ros1 and spec.compression == "lz4":
+            # LZ4 chunks (what the mcap CLI and Foxglove write): rosbags' MCAP writer only
+            # writes zstd ones, so its storage's chunk compressor is swapped.
+            import lz4.frame
+
+            if spec.fmt != "mcap":
+                raise ValueError("lz4 chunks are an MCAP storage option")
+            w.storage.compression = "lz4"
+            w.storage.compressor = lz4.frame.compress
         self.part_paths.append(p)
         return w
 

@@ -17,7 +17,7 @@ import os
 import re
 import struct
 from collections import defaultdict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
@@ -234,28 +234,20 @@ def iter_raw(
     """(topic, bag time ns, raw bytes) of the given topics in bag-time order; a read failure
     (truncated chunk, corrupt database) becomes a BagError naming the file and the last topic.
 
-    Two readers replace rosbags' where they can, for speed (bench/bench_bags.py), yielding the
-    same messages in the same order: ROS1 bags through a memory map (`_ros1_messages`: the raw
-    data of a message in an uncompressed chunk is a memoryview of the page cache, so the ~2/3
-    of image frames the grid never uses are never copied), ROS2 sqlite3 storages with one query
-    per file over a memory-mapped database (`_sqlite_messages`), and MCAP files whose chunks are
-    all uncompressed through a memory map as well (`_mcap_messages`). Compressed MCAP chunks,
-    message-compressed ROS2 bags and anything else go through rosbags.
+    `raw_plan` chooses the reader: the converter's own zero-copy readers for every storage and
+    compression a recorder writes (ROS1 bags with none / lz4 / bz2 chunks, ROS2 sqlite3, MCAP
+    with none / zstd / lz4 chunks, per-message zstd), rosbags' for anything else; both yield
+    the same messages in the same order (tests/test_bags_reader.py).
 
-    Messages of the `lazy` topics may come as a `LazyBlob` (sqlite3 storage): its first bytes
-    (header stamp) are read, the rest only if the caller loads it."""
-    conns = [c for c in reader.connections if c.topic in set(topics)]
+    Messages of the `lazy` topics may come as a `LazyBlob`: its first bytes (enough for a
+    header stamp) are at hand, the rest is read (sqlite3) or decompressed (per-message
+    compression) only if the caller loads it."""
+    wanted = set(topics)
+    conns = [c for c in reader.connections if c.topic in wanted]
     last_topic: str | None = None
     try:
-        if is_ros1(reader) and conns and all(_ros1_part(c) is not None for c in conns):
-            messages = _ros1_messages(conns)
-        elif conns and (plan := _ros2_plan(conns, "sqlite3")) is not None:
-            messages = _sqlite_messages(plan, set(lazy))
-        elif conns and (plan := _ros2_plan(conns, "mcap")) is not None:
-            messages = _mcap_messages(plan)
-        else:
-            messages = reader.messages(connections=conns)
-        for conn, bag_ns, raw in messages:
+        plan = raw_plan(reader, conns)
+        for conn, bag_ns, raw in plan.messages(set(lazy)):
             last_topic = conn.topic
             yield conn.topic, int(bag_ns), raw
     except BagError:
@@ -268,35 +260,218 @@ def iter_raw(
         ) from exc
 
 
-def _ros2_plan(conns: list[Any], storage_kind: str) -> list[tuple[Any, dict[int, Any]]] | None:
-    """(storage, {storage connection id: connection}) in storage order, when every connection
-    lives in `storage_kind` storage ("sqlite3" or "mcap") the fast readers handle, as rosbags'
-    DirectoryReader / storage readers hold it; else None (rosbags reads)."""
+# ------------------------------------------------------------------------- decompression
+# One call per chunk (or per message), straight from a memoryview of the file's map, so the
+# compressed bytes are never copied first: zstd through `zstandard` (about 3.5x faster here
+# than the `compression.zstd` / `backports.zstd` module rosbags decompresses with), lz4 and bz2
+# through `lz4.frame` and the standard library. A codec whose module is missing is not in the
+# table: its bags go through rosbags.
+def _zstd_codec() -> tuple[Callable[..., bytes], Callable[[Any, int], bytes]] | None:
     try:
-        if storage_kind == "sqlite3":
-            from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader as StorageReader
-        else:
-            from rosbags.rosbag2.storage_mcap import McapReader as StorageReader
+        import zstandard
     except ImportError:
         return None
+    dctx = zstandard.ZstdDecompressor()
+
+    def decompress(data: Any, size: int | None = None) -> bytes:
+        try:
+            # One frame and nothing after it (rosbag2 writes one frame per chunk / message).
+            return dctx.decompress(data, max_output_size=size or 0, allow_extra_data=False)
+        except zstandard.ZstdError:
+            # Several frames, or a frame without its content size: what rosbags accepts.
+            from rosbags.rosbag2.storage_mcap import zstd
+
+            return zstd.decompress(bytes(data))
+
+    def head(data: Any, n: int) -> bytes:
+        # Decodes the first zstd block (<= 128 KiB) only, not the whole message.
+        with dctx.stream_reader(data, read_size=1 << 14) as stream:
+            out = b""
+            while len(out) < n and (more := stream.read(n - len(out))):
+                out += more
+        return out
+
+    return decompress, head
+
+
+def _chunk_codecs() -> dict[str, Callable[[Any, int | None], bytes]]:
+    codecs: dict[str, Callable[[Any, int | None], bytes]] = {}
+    with suppress(ImportError):
+        import bz2
+
+        codecs["bz2"] = lambda data, size: bz2.decompress(data)
+    with suppress(ImportError):
+        import lz4.frame
+
+        codecs["lz4"] = lambda data, size: lz4.frame.decompress(data)
+    zstd = _zstd_codec()
+    if zstd is not None:
+        codecs["zstd"] = zstd[0]
+    return codecs
+
+
+_UNCOMPRESSED = ("", "none")
+CHUNK_DECOMPRESSORS = _chunk_codecs()  # compression name -> (data, uncompressed size) -> bytes
+_ZSTD = _zstd_codec()
+MESSAGE_DECOMPRESSORS = {"zstd": _ZSTD} if _ZSTD is not None else {}
+
+
+def _decompress_chunk(data: memoryview, compression: str, size: int | None, where: str) -> Any:
+    if compression in _UNCOMPRESSED:
+        return data
+    raw = CHUNK_DECOMPRESSORS[compression](data, size)
+    if size is not None and len(raw) != size:
+        raise ValueError(f"{where} decompresses to {len(raw)} bytes, its index says {size}")
+    return memoryview(raw)
+
+
+def _chunk_label(kinds: set[str]) -> str:
+    packed = sorted(k for k in kinds if k not in _UNCOMPRESSED)
+    return f"{'+'.join(packed)} chunks" if packed else "none"
+
+
+# --------------------------------------------------------------------------------- plans
+@dataclass(frozen=True)
+class RawPlan:
+    """How `iter_raw` reads a set of connections.
+
+    reader: "ros1", "sqlite3" or "mcap" (the converter's own readers) or "rosbags" (the
+    fallback, with `why`); compression: what is decompressed on the way ("none", "lz4 chunks",
+    "bz2 chunks", "zstd chunks", "zstd messages", "zstd file" (rosbags decompressed the storage
+    files when it opened the bag))."""
+
+    reader: str
+    compression: str
+    messages: Callable[[set[str]], Iterator[tuple[Any, int, Any]]]
+    why: str = ""
+
+    @property
+    def fast(self) -> bool:
+        return self.reader != "rosbags"
+
+    def describe(self) -> str:
+        text = f"{self.reader} reader, compression {self.compression}"
+        return f"{text} ({self.why})" if self.why else text
+
+
+def raw_plan(reader: Any, conns: list[Any]) -> RawPlan:
+    """The reader `iter_raw` uses for `conns` of an open AnyReader: the converter's own where
+    the storage, its layout and its compression allow, else rosbags' (with the reason)."""
+    plan = (_ros1_plan(conns) if is_ros1(reader) else _ros2_plan(conns)) if conns else None
+    if isinstance(plan, RawPlan):
+        return plan
+    return RawPlan(
+        "rosbags",
+        _rosbags_compression(reader),
+        lambda lazy: reader.messages(connections=conns),
+        plan or "no topics to read",
+    )
+
+
+def _rosbags_compression(reader: Any) -> str:
+    """What an AnyReader decompresses, for the fallback's description."""
+    chunks: set[str] = set()
+    other: set[str] = set()
+    for r in getattr(reader, "readers", []):
+        ros1_chunks = getattr(r, "chunks", None)
+        if isinstance(ros1_chunks, dict):
+            chunks.update(_ros1_compression(c.decompressor) for c in ros1_chunks.values())
+            continue
+        inner = getattr(r, "storage", r)  # rosbag2: a bag folder's or a storage file's reader
+        meta = getattr(inner, "metadata", None)
+        mode = getattr(meta, "compression_mode", None)
+        if mode:
+            other.add(f"{meta.compression_format} {mode}{'s' if mode == 'message' else ''}")
+        for storage in getattr(inner, "storages", None) or [inner]:
+            chunks.update(c.compression for c in getattr(storage, "chunks", None) or [])
+    labels = [_chunk_label(chunks), *sorted(other)]
+    return ", ".join(x for x in labels if x != "none") or "none"
+
+
+try:
+    from rosbags.rosbag1.reader import decompressors as _rosbags_ros1_codecs
+except ImportError:  # another rosbags layout: ROS1 bags go through rosbags
+    _rosbags_ros1_codecs = {}
+
+
+def _ros1_compression(decompressor: Any) -> str:
+    """A rosbags ROS1 chunk's compression name, from the decompressor rosbags chose for it."""
+    for name, fn in _rosbags_ros1_codecs.items():
+        if fn is decompressor:
+            return name
+    return "unknown"
+
+
+def _ros1_part(conn: Any) -> Any:
+    """The rosbags ROS1 reader owning a connection, if it has the fields the fast path uses."""
+    part = getattr(conn, "owner", None)
+    if all(hasattr(part, a) for a in ("path", "chunks", "indexes", "connections")):
+        return part
+    return None
+
+
+def _ros1_plan(conns: list[Any]) -> RawPlan | str:
+    parts: dict[int, tuple[Any, list[Any]]] = {}
+    for conn in conns:
+        part = _ros1_part(conn)
+        if part is None:
+            return "this rosbags version's ROS1 reader lacks the fields the fast reader uses"
+        parts.setdefault(id(part), (part, []))[1].append(conn)
+    kinds = {
+        _ros1_compression(c.decompressor) for p, _ in parts.values() for c in p.chunks.values()
+    }
+    missing = sorted(k for k in kinds if k not in _UNCOMPRESSED and k not in CHUNK_DECOMPRESSORS)
+    if missing:
+        return f"no decompressor for {'/'.join(missing)} chunks"
+    groups = list(parts.values())
+    return RawPlan("ros1", _chunk_label(kinds), lambda lazy: _ros1_messages(groups))
+
+
+def _ros2_plan(conns: list[Any]) -> RawPlan | str:
+    """The sqlite3 or MCAP reader over every storage file holding `conns`, as rosbags'
+    DirectoryReader / storage readers hold them."""
+    try:
+        from rosbags.rosbag2.storage_mcap import McapReader
+        from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+    except ImportError:
+        return "this rosbags version's storage readers are not where the fast reader looks"
     owners: dict[int, tuple[Any, list[Any]]] = {}
     for conn in conns:
         owner = getattr(conn, "owner", None)
         owners.setdefault(id(owner), (owner, []))[1].append(conn)
     plan: list[tuple[Any, dict[int, Any]]] = []
+    storage_kinds: set[str] = set()
+    chunk_kinds: set[str] = set()
+    modes: set[tuple[str, str]] = set()
     for owner, cs in owners.values():
         meta = getattr(owner, "metadata", None)
-        if getattr(meta, "compression_mode", None) == "message":
-            return None
+        mode = getattr(meta, "compression_mode", None)
+        if mode:
+            fmt = str(getattr(meta, "compression_format", None))
+            if mode == "message" and fmt not in MESSAGE_DECOMPRESSORS:
+                return f"no decompressor for {fmt}-compressed messages"
+            modes.add((mode, fmt))
         storages = getattr(owner, "storages", None)
         storages = [owner] if storages is None else storages
         for storage in storages:
-            if not isinstance(storage, StorageReader) or not isinstance(storage.path, Path):
-                return None
-            if storage_kind == "mcap" and (
-                not storage.chunks or any(c.compression for c in storage.chunks)
-            ):
-                return None  # unindexed, or compressed chunks: rosbags decompresses
+            if not isinstance(getattr(storage, "path", None), Path):
+                return "a storage that is not a file"
+            if isinstance(storage, Sqlite3Reader):
+                storage_kinds.add("sqlite3")
+            elif isinstance(storage, McapReader):
+                storage_kinds.add("mcap")
+                if not storage.chunks:
+                    return "an MCAP file without a chunk index"
+                chunk_kinds.update(c.compression for c in storage.chunks)
+                missing = sorted(
+                    c
+                    for c in chunk_kinds
+                    if c not in _UNCOMPRESSED and c not in CHUNK_DECOMPRESSORS
+                )
+                if missing:
+                    return f"no decompressor for {'/'.join(missing)} chunks"
+            else:
+                return f"storage plugin {type(storage).__name__}"
             # DirectoryReader's rule: a storage topic belongs to the first connection of the same
             # topic, type, serialization and QoS profiles (and type hash, where both have one).
             ids = {}
@@ -306,7 +481,24 @@ def _ros2_plan(conns: list[Any], storage_kind: str) -> list[tuple[Any, dict[int,
                     ids[x.id] = match
             if ids:
                 plan.append((storage, ids))
-    return plan
+    if len(storage_kinds) != 1 or len(modes) > 1:
+        return "storages or compression modes differ within the recording"
+    kind = storage_kinds.pop()
+    mode, fmt = modes.pop() if modes else (None, None)
+    per_message = mode == "message"
+    labels = [_chunk_label(chunk_kinds)] if kind == "mcap" else []
+    if mode:
+        labels.append(f"{fmt} {mode}s" if per_message else f"{fmt} {mode}")
+    label = ", ".join(x for x in labels if x != "none") or "none"
+
+    def messages(lazy: set[str]) -> Iterator[tuple[Any, int, Any]]:
+        if kind == "sqlite3":
+            raw = _sqlite_messages(plan, set() if per_message else lazy)
+        else:
+            raw = _mcap_messages(plan)
+        return _decompress_messages(raw, lazy, fmt) if per_message else raw
+
+    return RawPlan(kind, label, messages)
 
 
 def _same_topic(conn: Any, stored: Any) -> bool:
@@ -318,22 +510,60 @@ def _same_topic(conn: Any, stored: Any) -> bool:
     )
 
 
-_SQLITE_MMAP_BYTES = 1 << 40  # map the whole file: about half the time of sqlite's page reads
-
-
+# ----------------------------------------------------------------------------- lazy blobs
 class LazyBlob:
-    """A sqlite3-stored message whose data is read when needed: `head` holds its first bytes
+    """A message whose data is read or decompressed when needed: `head` holds its first bytes
     (enough for a header stamp), `load()` the whole message."""
 
-    __slots__ = ("head", "_db", "_rowid")
+    __slots__ = ("head",)
     HEAD_BYTES = 32
 
+    def __init__(self, head: bytes) -> None:
+        self.head = head
+
+    def load(self) -> bytes:
+        raise NotImplementedError
+
+
+class _SqliteBlob(LazyBlob):
+    """A sqlite3 row's data, read with blobopen when loaded."""
+
+    __slots__ = ("_db", "_rowid")
+
     def __init__(self, head: bytes, db: _SqliteFile, rowid: int) -> None:
-        self.head, self._db, self._rowid = head, db, rowid
+        super().__init__(head)
+        self._db, self._rowid = db, rowid
 
     def load(self) -> bytes:
         with self._db.connection().blobopen("messages", "data", self._rowid, readonly=True) as b:
             return b.read()
+
+
+class _CompressedBlob(LazyBlob):
+    """A compressed message: only its first zstd block is decompressed for `head`."""
+
+    __slots__ = ("_data", "_codec")
+
+    def __init__(self, data: Any, codec: tuple[Callable[..., bytes], Callable[..., bytes]]) -> None:
+        super().__init__(codec[1](data, self.HEAD_BYTES))
+        self._data, self._codec = data, codec
+
+    def load(self) -> bytes:
+        return self._codec[0](self._data)
+
+
+def _decompress_messages(
+    messages: Iterator[tuple[Any, int, Any]], lazy: set[str], fmt: str
+) -> Iterator[tuple[Any, int, Any]]:
+    """Per-message compression: lazy topics' messages as `_CompressedBlob`s, others whole."""
+    codec = MESSAGE_DECOMPRESSORS[fmt]
+    decompress = codec[0]
+    for conn, ts, raw in messages:
+        yield conn, ts, _CompressedBlob(raw, codec) if conn.topic in lazy else decompress(raw)
+
+
+# --------------------------------------------------------------------------------- sqlite3
+_SQLITE_MMAP_BYTES = 1 << 40  # map the whole file: about half the time of sqlite's page reads
 
 
 class _SqliteFile:
@@ -380,20 +610,26 @@ def _sqlite_messages(
             for rowid, topic_id, timestamp, raw in rows:
                 if raw is None and topic_id in lazy_ids:
                     with con.blobopen("messages", "data", rowid, readonly=True) as b:
-                        raw = LazyBlob(b.read(LazyBlob.HEAD_BYTES), db, rowid)
+                        raw = _SqliteBlob(b.read(LazyBlob.HEAD_BYTES), db, rowid)
                 yield ids[topic_id], timestamp, raw
         finally:
             db.close()
 
 
+# ------------------------------------------------------------------------------------ mcap
 _MCAP_MESSAGE = 0x05
 _MCAP_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _U64 = struct.Struct("<Q")
 
 
+def _mcap_key(item: tuple) -> tuple[int, int]:
+    return item[0], item[1]
+
+
 def _mcap_messages(plan: list[tuple[Any, dict[int, Any]]]) -> Iterator[tuple[Any, int, memoryview]]:
-    """Messages of uncompressed, indexed MCAP files in rosbags' order: chunks merged by
-    (log time, chunk offset), each chunk's messages sorted stably by log time."""
+    """Messages of indexed MCAP files in rosbags' order: chunks merged by (log time, chunk
+    offset), each chunk's messages sorted stably by log time. A chunk is read (and
+    decompressed, once) only when the merge reaches its start time."""
     for storage, ids in plan:
         with _mapped(storage.path) as view:
             if view is None:
@@ -403,8 +639,9 @@ def _mcap_messages(plan: list[tuple[Any, dict[int, Any]]]) -> Iterator[tuple[Any
                 for info in storage.chunks
                 if any(info.channel_count.get(cid, 0) for cid in ids)
             ]
-            for item in heapq.merge(*chunks, key=lambda m: (m[0], m[1])):
-                yield item[2], item[0], item[3]
+            for log_time, _, conn, data in heapq.merge(*chunks, key=_mcap_key):
+                if conn is not None:
+                    yield conn, log_time, data
 
 
 @contextmanager
@@ -426,13 +663,21 @@ def _mapped(path: Path) -> Iterator[memoryview | None]:
             mapped.close()
 
 
-def _mcap_chunk(view: memoryview, info: Any, ids: dict[int, Any]) -> list[tuple]:
+def _mcap_chunk(view: memoryview, info: Any, ids: dict[int, Any]) -> Iterator[tuple]:
+    """(log time, chunk offset, connection, data) of one chunk, after a (start time, 0, None,
+    None) placeholder that lets the merge postpone reading the chunk, as rosbags does."""
+    yield info.message_start_time, 0, None, None
     # Chunk record: opcode (1) + length (8), then start, end, uncompressed size (8 each),
-    # crc (4), compression string (4 + n), compressed size (8), records.
+    # crc (4), compression string (4 + n), compressed size (8), records. The CRC is not
+    # checked (rosbags checks it): sizes catch a cut file, and it would cost a pass over every
+    # byte, image frames the grid never uses included.
+    where = f"chunk at byte {info.chunk_start_offset}"
     start = info.chunk_start_offset + 9 + 40 + len(info.compression)
-    records = view[start : start + info.compressed_size]
-    if len(records) != info.compressed_size:
-        raise ValueError(f"chunk at byte {info.chunk_start_offset} is cut short")
+    stored = view[start : start + info.compressed_size]
+    if len(stored) != info.compressed_size:
+        raise ValueError(f"{where} is cut short")
+    records = _decompress_chunk(stored, info.compression, info.uncompressed_size, where)
+    first, last = info.message_start_time, info.message_end_time
     out = []
     pos, end = 0, len(records)
     while pos < end:
@@ -441,38 +686,24 @@ def _mcap_chunk(view: memoryview, info: Any, ids: dict[int, Any]) -> list[tuple]
         body = pos + 9
         pos = body + length
         if pos > end:
-            raise ValueError(
-                f"a record runs past the end of the chunk at {info.chunk_start_offset}"
-            )
+            raise ValueError(f"a record runs past the end of the {where}")
         if op != _MCAP_MESSAGE:
             continue
         channel, _, log_time, _ = _MCAP_MESSAGE_HEAD.unpack_from(records, body)
         conn = ids.get(channel)
-        if conn is not None:
+        if conn is not None and first <= log_time <= last:  # rosbags' bounds: the chunk's own
             out.append((log_time, info.chunk_start_offset, conn, records[body + 22 : pos]))
-    out.sort(key=lambda m: m[0])
-    return out
+    out.sort(key=_mcap_key)
+    yield from out
 
 
+# ------------------------------------------------------------------------------------ ros1
 # ROS1 record layout (rosbag format 2.0): u32 header length, header fields (u32 length +
 # b"name=value"), u32 data length, data. Ops: 0x02 message data, 0x07 connection.
 _OP_MSGDATA = 0x02
 _OP_CONNECTION = 0x07
 _U32 = struct.Struct("<I")
-try:
-    from rosbags.rosbag1.reader import decompressors as _ros1_decompressors
-
-    _ROS1_NO_COMPRESSION = _ros1_decompressors.get("none")
-except ImportError:  # another rosbags layout: every chunk goes through its decompressor
-    _ROS1_NO_COMPRESSION = None
-
-
-def _ros1_part(conn: Any) -> Any:
-    """The rosbags ROS1 reader owning a connection, if it has the fields the fast path uses."""
-    part = getattr(conn, "owner", None)
-    if all(hasattr(part, a) for a in ("path", "chunks", "indexes", "connections")):
-        return part
-    return None
+_ROS1_CHUNK_CACHE = 2  # decompressed chunks kept: index order may return to the previous one
 
 
 def _record_op(header: memoryview) -> int:
@@ -487,14 +718,12 @@ def _record_op(header: memoryview) -> int:
     raise ValueError("a record header has no op field")
 
 
-def _ros1_messages(conns: list[Any]) -> Iterator[tuple[Any, int, memoryview]]:
-    """Messages of `conns` over every part of a (split) ROS1 bag in time order, as AnyReader
-    merges its parts' readers."""
-    parts: dict[int, tuple[Any, list[Any]]] = {}
-    for conn in conns:
-        part = _ros1_part(conn)
-        parts.setdefault(id(part), (part, []))[1].append(conn)
-    streams = [_ros1_part_messages(part, cs) for part, cs in parts.values()]
+def _ros1_messages(
+    parts: list[tuple[Any, list[Any]]],
+) -> Iterator[tuple[Any, int, memoryview]]:
+    """Messages of each (part, connections) over every part of a (split) ROS1 bag in time
+    order, as AnyReader merges its parts' readers."""
+    streams = [_ros1_part_messages(part, cs) for part, cs in parts]
     if len(streams) == 1:
         return streams[0]
     return heapq.merge(*streams, key=lambda item: item[1])
@@ -502,11 +731,13 @@ def _ros1_messages(conns: list[Any]) -> Iterator[tuple[Any, int, memoryview]]:
 
 def _ros1_part_messages(part: Any, conns: list[Any]) -> Iterator[tuple[Any, int, memoryview]]:
     """One ROS1 file's messages of `conns` in time order, as rosbags' Reader.messages yields
-    them (same index, same tie order), with zero-copy data for uncompressed chunks."""
+    them (same index, same tie order): zero-copy views of uncompressed chunks, and of each
+    compressed chunk decompressed once."""
     with _mapped(part.path) as view:
         if view is None:
             return
         chunk_at, chunk = -1, view[:0]
+        recent: dict[int, Any] = {}
         # (time, k) keys: ties keep the order of `conns`, as heapq.merge of the index lists does.
         index = heapq.merge(
             *(
@@ -516,14 +747,17 @@ def _ros1_part_messages(part: Any, conns: list[Any]) -> Iterator[tuple[Any, int,
         )
         for time_ns, k, chunk_pos, offset in index:
             if chunk_pos != chunk_at:
-                info = part.chunks[chunk_pos]
-                stored = view[info.datapos : info.datapos + info.datasize]
-                if len(stored) != info.datasize:
-                    raise ValueError(f"chunk at byte {info.datapos} is cut short")
-                if info.decompressor is _ROS1_NO_COMPRESSION:
-                    chunk = stored
-                else:
-                    chunk = memoryview(info.decompressor(bytes(stored)))
+                chunk = recent.get(chunk_pos)
+                if chunk is None:
+                    info = part.chunks[chunk_pos]
+                    where = f"chunk at byte {info.datapos}"
+                    stored = view[info.datapos : info.datapos + info.datasize]
+                    if len(stored) != info.datasize:
+                        raise ValueError(f"{where} is cut short")
+                    name = _ros1_compression(info.decompressor)
+                    chunk = recent[chunk_pos] = _decompress_chunk(stored, name, None, where)
+                    if len(recent) > _ROS1_CHUNK_CACHE:
+                        del recent[next(iter(recent))]
                 chunk_at = chunk_pos
             pos = offset
             while True:
