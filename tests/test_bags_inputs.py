@@ -57,7 +57,29 @@ def _bad_cases(tmp: Path) -> dict[str, tuple[Path, str]]:
     cases: dict[str, tuple[Path, str]] = {}
     f = _bad(tmp, "truncated")
     truncate(next(f.glob("*.bag")))
-    cases["truncated"] = (f, r"truncated\.bag: (cannot open|reading failed)")
+    cases["truncated"] = (
+        f,
+        r"truncated\.bag: cannot open .*: truncated\.bag ends at byte \d+, before its index at "
+        r"byte \d+: the file looks truncated \(an interrupted recording or copy\)\. `rosbag "
+        r"reindex .*truncated\.bag`",
+    )
+    # an MCAP cut short (compressed chunks): rosbags says "File end magic is invalid"
+    f = _bad(tmp, "truncated_mcap", fmt="mcap", compression="storage")
+    truncate(f / "truncated_mcap")
+    cases["truncated_mcap"] = (
+        f,
+        r"truncated_mcap: cannot open \(AnyReaderError: File end magic is invalid\.\): "
+        r"truncated_mcap\.mcap does not end with the MCAP end magic: the file looks truncated "
+        r"\(an interrupted recording or copy\)\. .*`mcap recover .*truncated_mcap\.mcap -o "
+        r".*truncated_mcap_recovered\.mcap`; convert that one",
+    )
+    f = _bad(tmp, "truncated_db3", fmt="sqlite3")
+    truncate(f / "truncated_db3")
+    cases["truncated_db3"] = (
+        f,
+        r"truncated_db3: .*truncated_db3\.db3 holds \d+ bytes, not its \d+ pages of \d+ bytes: "
+        r"the file looks truncated .*`sqlite3 .*\.recover",
+    )
     f = tmp / "empty"
     f.mkdir()
     write_empty_bag(f / "empty.bag")

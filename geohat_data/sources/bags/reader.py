@@ -186,13 +186,99 @@ def open_reader(recording: Recording) -> Iterator[Any]:
         reader = AnyReader(list(recording.paths), default_typestore=get_typestore(store))
         reader.open()
     except Exception as exc:  # rosbags raises several types (and sqlite/zstd errors)
-        raise BagError(recording.path, f"cannot open ({_describe(exc)})") from exc
+        hint = damage_hint(recording)
+        raise BagError(
+            recording.path, f"cannot open ({_describe(exc)})" + (f": {hint}" if hint else "")
+        ) from exc
     try:
         yield reader
     finally:
         # Closing a damaged bag must not hide the error that stopped reading it.
         with suppress(Exception):
             reader.close()
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_ROS1_MAGIC = b"#ROSBAG V2.0\n"
+
+
+def damage_hint(recording: Recording) -> str | None:
+    """Why a recording's files look cut short, and what can still be done, or None when their
+    ends look whole (then the error itself says what is wrong)."""
+    for f in recording.files():
+        try:
+            size = f.stat().st_size
+            with open(f, "rb") as fh:
+                head = fh.read(4096)
+                fh.seek(max(0, size - len(_MCAP_MAGIC)))
+                tail = fh.read()
+        except OSError:
+            continue
+        if f.suffix == ".mcap" and head.startswith(_MCAP_MAGIC) and tail != _MCAP_MAGIC:
+            return (
+                f"{f.name} does not end with the MCAP end magic: the file looks truncated (an "
+                "interrupted recording or copy). The mcap CLI rewrites what it still holds "
+                f"(every complete chunk) into a readable file: `mcap recover {f} -o "
+                f"{f.with_name(f.stem + '_recovered.mcap')}`; convert that one"
+            )
+        if f.suffix == ".bag" and head.startswith(_ROS1_MAGIC):
+            what = _ros1_cut(f, size, head[len(_ROS1_MAGIC) :])
+            if what:
+                return (
+                    f"{f.name} {what}: the file looks truncated (an interrupted recording or "
+                    f"copy). `rosbag reindex {f}` (ROS1's rosbag tool; it keeps a .orig.bag "
+                    "copy) rebuilds the index from the messages it still holds; convert the "
+                    "reindexed file"
+                )
+        if f.suffix == ".db3" and head.startswith(b"SQLite format 3\x00") and len(head) >= 100:
+            page = int.from_bytes(head[16:18], "big")
+            page = 65536 if page == 1 else page
+            pages = int.from_bytes(head[28:32], "big")
+            wal = f.with_name(f.name + "-wal").exists()  # pages still in the log: not counted
+            if not (size % page or (size < page * pages and not wal)):
+                continue
+            return (
+                f"{f.name} holds {size} bytes, not its {pages} pages of {page} bytes: the file "
+                "looks truncated (an interrupted recording or copy). `sqlite3 "
+                f"{f} .recover | sqlite3 {f.with_name(f.stem + '_recovered.db3')}` salvages "
+                "the rows it still holds; put that file in place and run `ros2 bag reindex` "
+                "on the folder, then convert it"
+            )
+    return None
+
+
+def _ros1_cut(path: Path, size: int, record: bytes) -> str | None:
+    """How a ROS1 bag is cut short, from its header record (u32 header length, u32-sized
+    `name=value` fields: index_pos, conn_count, chunk_count) and the index records it points
+    to (connections, then chunk infos, each u32 header length + header + u32 data length +
+    data), or None if the index is whole."""
+    try:
+        (hlen,) = struct.unpack_from("<I", record, 0)
+        fields, pos = {}, 4
+        while pos + 4 <= 4 + hlen:
+            (n,) = struct.unpack_from("<I", record, pos)
+            name, _, value = record[pos + 4 : pos + 4 + n].partition(b"=")
+            fields[name] = value
+            pos += 4 + n
+        index_pos = struct.unpack("<Q", fields[b"index_pos"])[0]
+        records = sum(struct.unpack("<I", fields[k])[0] for k in (b"conn_count", b"chunk_count"))
+    except (struct.error, KeyError):
+        return None
+    if index_pos == 0:
+        return "has no index (the recorder never closed it)"
+    if index_pos >= size:
+        return f"ends at byte {size}, before its index at byte {index_pos}"
+    with open(path, "rb") as fh:
+        fh.seek(index_pos)
+        for _ in range(records):
+            for _part in range(2):  # header, then data
+                raw = fh.read(4)
+                if len(raw) < 4:
+                    return f"ends at byte {size}, inside its index"
+                fh.seek(struct.unpack("<I", raw)[0], os.SEEK_CUR)
+            if fh.tell() > size:
+                return f"ends at byte {size}, inside its index"
+    return None
 
 
 def _describe(exc: BaseException) -> str:
@@ -254,9 +340,11 @@ def iter_raw(
         raise
     except Exception as exc:
         where = f" after a message on {last_topic}" if last_topic else ""
+        hint = damage_hint(recording)
         raise BagError(
             recording.path,
-            f"reading failed{where} ({_describe(exc)}); the bag is truncated or corrupt",
+            f"reading failed{where} ({_describe(exc)}); "
+            + (hint or "the bag is truncated or corrupt"),
         ) from exc
 
 
@@ -782,12 +870,16 @@ def check_counts(recording: Recording, expected: dict[str, int], read: dict[str,
     for topic, n_meta in expected.items():
         n_read = read.get(topic, 0)
         if n_read != n_meta:
+            hint = damage_hint(recording)
             raise BagError(
                 recording.path,
                 f"the bag's metadata lists {n_meta} messages but its storage yielded {n_read}: "
-                "metadata and storage disagree (edited metadata.yaml, QoS profiles that differ "
-                "from the storage's, or an interrupted recording); `ros2 bag reindex` rebuilds "
-                "the metadata",
+                + (
+                    hint
+                    or "metadata and storage disagree (edited metadata.yaml, QoS profiles that "
+                    "differ from the storage's, or an interrupted recording); `ros2 bag "
+                    "reindex` rebuilds the metadata"
+                ),
                 topic,
             )
 
