@@ -4,6 +4,7 @@ line would be (a subprocess), on bags written with rosbags."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -96,8 +97,15 @@ def test_inspect_bag_lists_topics_rates_and_gaps(real_bags: Path, tmp_path: Path
     assert head["missing_estimate"] == 2  # frames 10 and 11 of the head camera are dropped
     joints = topics["/airbot_play/joint_states"]
     assert 145 < joints["rate_hz"] < 155 and not joints["gaps"]
-    cmd = topics["/cmd_vel"]  # bursty: the pause between two bursts is a gap
-    assert cmd["time_source"] == "bag" and cmd["gaps"]
+    cmd = topics["/cmd_vel"]  # bursty: two bursts at 20 Hz, the pause between them a silence
+    assert cmd["time_source"] == "bag" and len(cmd["gaps"]) == 1
+    assert cmd["bursts"] == 2 and cmd["missing_estimate"] == 0  # a silence is not missing
+    assert 19.9 < cmd["rate_hz"] < 20.1 and 0.4 < cmd["silent_s"] < 0.5
+    assert head["bursts"] == 1 and not head["gaps"]
+    line = next(x for x in run.stdout.splitlines() if "/cmd_vel" in x)
+    assert re.search(
+        r"2 bursts, 1 silence > 0.25 s \(0.45 s in all, longest 0.45 s at 0.65\d* s\)", line
+    )
     assert topics["/airbot_play/gripper/position"]["time_source"] == "bag"
     gap_bag = tmp_path / "gap.bag"
     write_bag(gap_bag, duration_s=3.0, camera_gap_s=(1.0, 0.8), **SMALL)

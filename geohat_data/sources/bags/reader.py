@@ -887,11 +887,14 @@ def check_counts(recording: Recording, expected: dict[str, int], read: dict[str,
 # --------------------------------------------------------------------------------- inspect
 def inspect_recording(recording: Recording, *, gap_s: float | None = None) -> dict[str, Any]:
     """Topics of a recording with type, count, rate, jitter, messages missing at the median
-    rate (dropped frames), stamp source and gaps (one full read).
+    rate (dropped frames), stamp source, and its bursts and the silences between them (one
+    full read).
 
-    A gap is an interval between consecutive messages longer than `gap_s`, default
-    max(0.1 s, 5 median periods). Times are header stamps where the type has a header and
-    they are non-zero, else bag time.
+    A silence (listed as a gap) is an interval between consecutive messages longer than
+    `gap_s`, default max(0.1 s, 5 median periods); a topic published in bursts (a teleoperation
+    `cmd_vel`) or with a gap has several bursts. Rate, jitter and missing messages are
+    measured within bursts: a silence is not counted as missing messages. Times are header
+    stamps where the type has a header and they are non-zero, else bag time.
     """
     with open_reader(recording) as reader:
         table = topic_table(reader)
@@ -926,17 +929,20 @@ def inspect_recording(recording: Recording, *, gap_s: float | None = None) -> di
             period = float(np.median(diffs))
             threshold = gap_s if gap_s is not None else max(0.1, 5.0 * period)
             big = np.flatnonzero(diffs > threshold)
+            within = diffs[diffs <= threshold]
+            busy_s = float(within.sum())
             entry.update(
                 {
-                    "rate_hz": round((times.size - 1) / ((times[-1] - times[0]) / NS), 3)
-                    if times[-1] > times[0]
-                    else None,
+                    # messages per second while the topic is publishing (silences left out)
+                    "rate_hz": round(within.size / busy_s, 3) if busy_s > 0 else None,
                     "median_period_ms": round(period * 1000, 3),
-                    # messages missing at the median rate (dropped frames for a camera)
+                    # messages missing at the median rate within bursts (dropped frames)
                     "missing_estimate": int(
-                        np.clip(np.rint(diffs / period) - 1, 0, None).sum() if period > 0 else 0
+                        np.clip(np.rint(within / period) - 1, 0, None).sum() if period > 0 else 0
                     ),
-                    "jitter_ms": round(float(np.std(diffs)) * 1000, 3),
+                    "jitter_ms": round(float(np.std(within)) * 1000, 3) if within.size else None,
+                    "bursts": int(big.size + 1),
+                    "silent_s": round(float(diffs[big].sum()), 3),
                     "first_s": round((int(times[0]) - start_ns) / NS, 3),
                     "last_s": round((int(times[-1]) - start_ns) / NS, 3),
                     "gap_threshold_s": round(threshold, 3),
@@ -971,15 +977,17 @@ def format_inspect(info: dict[str, Any]) -> str:
     width = max([len(t["topic"]) for t in info["topics"]] + [5])
     lines.append(
         f"  {'topic':<{width}}  {'type':<34} {'count':>6} {'rate Hz':>8} {'jitter ms':>9} "
-        f"{'missing':>7} {'clock':>6}  gaps"
+        f"{'missing':>7} {'clock':>6}  bursts and silences"
     )
     for t in info["topics"]:
         rate = t.get("rate_hz")
         gaps = t.get("gaps", [])
+        longest = max(gaps, key=lambda g: g["length_s"]) if gaps else None
         gap_text = (
-            f"{len(gaps)} > {t['gap_threshold_s']} s (longest {max(g['length_s'] for g in gaps)} s"
-            f" at {gaps[0]['at_s']} s)"
-            if gaps
+            f"{t['bursts']} bursts, {len(gaps)} silence{'s' if len(gaps) > 1 else ''} > "
+            f"{t['gap_threshold_s']} s ({t['silent_s']} s in all, longest "
+            f"{longest['length_s']} s at {longest['at_s']} s)"
+            if longest
             else "-"
         )
         count = str(t["count"])
@@ -987,7 +995,11 @@ def format_inspect(info: dict[str, Any]) -> str:
             count += f" (metadata {t['count_in_metadata']})"
         lines.append(
             f"  {t['topic']:<{width}}  {str(t['type']):<34} {count:>6} "
-            f"{f'{rate:.2f}' if rate else '-':>8} {t.get('jitter_ms', '-'):>9} "
-            f"{t.get('missing_estimate', '-'):>7} {t['time_source']:>6}  {gap_text}"
+            f"{f'{rate:.2f}' if rate else '-':>8} {_or_dash(t.get('jitter_ms')):>9} "
+            f"{_or_dash(t.get('missing_estimate')):>7} {t['time_source']:>6}  {gap_text}"
         )
     return "\n".join(lines)
+
+
+def _or_dash(value: Any) -> str:
+    return "-" if value is None else str(value)
