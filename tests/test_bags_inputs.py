@@ -205,6 +205,16 @@ def test_command_fallback_and_missing_optional_topics(tmp_path: Path) -> None:
     assert res.sync["base_state"].startswith("none")
 
 
+def test_a_map_without_a_time_section_takes_the_defaults(tmp_path: Path) -> None:
+    spec = json.loads(json.dumps(load_bag_map().spec))
+    defaults = spec.pop("time")
+    path = tmp_path / "no_time.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    assert load_bag_map(path).spec["time"] == defaults
+    spec["time"] = {"max_gap_s": 0.8}  # one key: the others take their defaults
+    assert load_bag_map(spec).spec["time"] == {**defaults, "max_gap_s": 0.8}
+
+
 def test_long_camera_gap_splits_or_rejects(tmp_path: Path) -> None:
     bag = tmp_path / "gap.bag"
     _small_bag(bag, duration_s=4.0, camera_gap_s=(1.6, 0.9), dropped={})
