@@ -203,6 +203,55 @@ def test_command_fallback_and_missing_optional_topics(tmp_path: Path) -> None:
         "none"
     )
     assert res.sync["base_state"].startswith("none")
+    # ... and so does the summary on screen, for every optional topic the bag lacks
+    report = convert_bags(tmp_path / "solo.bag", tmp_path / "solo.zarr", workers=1, progress=False)
+    assert (
+        "not recorded: arm.command (arm actions are the follower's next state), gripper.command "
+        "(gripper actions are the gripper's next state), base.command (base actions are 0), "
+        "base.state (the state's base velocities are 0)"
+    ) in report.summary()
+
+
+def test_summary_gives_the_steps_kept_and_the_recorded_length(tmp_path: Path) -> None:
+    """Kept steps at the grid rate and the recordings' own length are two numbers, both shown."""
+    _small_bag(tmp_path / "a.bag", duration_s=2.0, dropped={"head": tuple(range(20, 32))})
+    report = convert_bags(tmp_path, tmp_path / "a.zarr", workers=1, progress=False)
+    assert report.converted == 1, report.summary()
+    # 12 head frames missing: the grid drops steps there, the recording is still 2 s long
+    assert report.steps_s == report.steps / 10 and report.steps_s < 1.85
+    assert 1.95 < report.recorded_s <= 2.05
+    assert (
+        f"{report.steps} steps = {report.steps_s:.1f} s at the grid rate, of "
+        f"{report.recorded_s:.1f} s recorded"
+    ) in report.summary()
+    line = report.lines[0]
+    assert f"({report.steps_s:.1f} s of {report.recorded_s:.1f} s recorded)" in line
+
+
+def test_mixed_image_sizes_record_crop_resize_per_episode(tmp_path: Path) -> None:
+    """A folder mixing 320x240 and 424x240 cameras: each episode's metadata (and per-step
+    intrinsics) has its own crop box; the store's root says "varies" instead of the first."""
+    wide = {**SMALL, "width": 424, "cx": 212.3}
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _small_bag(tmp_path / "a" / "small.bag", seed=1)
+    _small_bag(tmp_path / "b" / "wide.bag", seed=2, start_s=1_700_000_500.0, **wide)
+    out = tmp_path / "mixed.zarr"
+    assert convert_bags(tmp_path / "a", out, workers=1, progress=False).converted == 1
+    root = open_store(out).attrs["cameras"]["head"]["crop_resize"]
+    assert root["crop_box_ltwh"] == [40, 0, 240, 240]  # one size so far: the box itself
+    assert convert_bags(tmp_path / "b", out, workers=1, progress=False).converted == 1
+    store = open_store(out)
+    for cam in ("head", "wrist"):
+        assert store.attrs["cameras"][cam]["crop_resize"] == "varies"
+        assert not store.attrs["cameras"][cam]["intrinsics_constant"]
+    boxes = [m["cameras"]["head"]["crop_box_ltwh"] for m in store.all_episode_meta()]
+    assert boxes == [[40, 0, 240, 240], [92, 0, 240, 240]]
+    assert validate_store(out).ok
+    # both in one run: the same
+    both = tmp_path / "both.zarr"
+    assert convert_bags(tmp_path, both, workers=1, progress=False).converted == 2
+    assert open_store(both).attrs["cameras"]["head"]["crop_resize"] == "varies"
 
 
 def test_a_map_without_a_time_section_takes_the_defaults(tmp_path: Path) -> None:

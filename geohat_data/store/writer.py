@@ -520,6 +520,15 @@ class EpisodeWriter:
         self.root.attrs["stats"] = stats
         self.attrs["stats"] = stats
 
+    def set_camera_attr(self, camera: str, key: str, value: Any) -> None:
+        """Set a producer's own key of one camera's root attributes (e.g. the bag converter's
+        crop_resize); the keys the writer manages are refused."""
+        if key in ("height", "width", "frame", "intrinsic_cv", "intrinsics_constant"):
+            raise ValueError(f"camera attribute '{key}' is managed by the writer")
+        cams = self.attrs["cameras"]
+        cams[camera][key] = json.loads(json.dumps(value, default=_json_default))
+        self.root.attrs["cameras"] = cams
+
     def set_attr(self, key: str, value: Any) -> None:
         """Set a root attribute (e.g. a collector's progress record); one atomic metadata write."""
         if key in ("geohat_format", "embodiment", "cameras", "stats", "pointmap"):

@@ -9,6 +9,7 @@ a summary. Alignment rules: `align`; encodings and resampling: `decode`.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections import deque
@@ -19,6 +20,7 @@ from typing import Any
 
 from geohat_data.episode import CAMERA_NAMES, Episode
 from geohat_data.sources.bags import decode
+from geohat_data.sources.bags.align import NS
 from geohat_data.sources.bags.episodes import SOURCE_NAME, build_episodes
 from geohat_data.sources.bags.reader import (
     BagError,
@@ -31,6 +33,7 @@ from geohat_data.sources.bags.streams import read_streams
 from geohat_data.sources.bags.topic_map import BagMap, load_bag_map
 
 MIN_POOL_RECORDINGS = 3  # fewer to convert: the default works in one process
+CROP_RESIZE_VARIES = "varies"  # the root crop_resize when recordings differ (see each episode)
 
 
 class BagConvertError(ValueError):
@@ -48,6 +51,7 @@ class RecordingResult:
     sync: dict[str, Any] = field(default_factory=dict)
     error: str | None = None
     seconds: float = 0.0
+    recorded_s: float = 0.0  # the recording's own length (first to last message)
 
     @property
     def ok(self) -> bool:
@@ -63,7 +67,7 @@ def convert_recording(
     t0 = time.perf_counter()
     digest = digest or recording_digest(recording)
     try:
-        episodes, sync = _episodes_of(recording, bag_map, digest)
+        episodes, sync, recorded_s = _episodes_of(recording, bag_map, digest)
     except BagError as exc:
         return RecordingResult(recording, digest, error=str(exc), seconds=time.perf_counter() - t0)
     except MemoryError:
@@ -75,15 +79,24 @@ def convert_recording(
             error=f"{recording.path}: unexpected {type(exc).__name__}: {exc}",
             seconds=time.perf_counter() - t0,
         )
-    return RecordingResult(recording, digest, episodes, sync, seconds=time.perf_counter() - t0)
+    return RecordingResult(
+        recording,
+        digest,
+        episodes,
+        sync,
+        seconds=time.perf_counter() - t0,
+        recorded_s=recorded_s,
+    )
 
 
 def _episodes_of(
     recording: Recording, bag_map: BagMap, digest: str
-) -> tuple[list[Episode], dict[str, Any]]:
-    """Read one recording and build its Episodes and sync report; every failure is a BagError."""
+) -> tuple[list[Episode], dict[str, Any], float]:
+    """Read one recording and build its Episodes and sync report (plus the recording's length
+    in s); every failure is a BagError."""
     t0 = time.perf_counter()
     with open_reader(recording) as reader:
+        recorded_s = max(0, int(reader.end_time) - int(reader.start_time)) / NS
         streams = read_streams(reader, recording, bag_map)
         read_s = time.perf_counter() - t0
         episodes, report = build_episodes(recording, bag_map, digest, streams)
@@ -91,7 +104,7 @@ def _episodes_of(
         "read_decode": round(read_s, 3),
         "total": round(time.perf_counter() - t0, 3),
     }
-    return episodes, report
+    return episodes, report, recorded_s
 
 
 def worker_init() -> None:
@@ -121,7 +134,8 @@ class BagConvertReport:
     failed: int = 0
     episodes: int = 0
     steps: int = 0
-    recorded_s: float = 0.0
+    steps_s: float = 0.0  # the steps written, at the grid rate (steps / control_hz)
+    recorded_s: float = 0.0  # the converted recordings' own lengths
     wall_s: float = 0.0
     lines: list[str] = field(default_factory=list)
     failures: list[dict[str, str]] = field(default_factory=list)
@@ -134,14 +148,16 @@ class BagConvertReport:
         out = asdict(self)
         for key in ("lines", "syncs", "store_created"):
             out.pop(key)
-        return out | {"recorded_s": round(self.recorded_s, 3), "wall_s": round(self.wall_s, 3)}
+        return out | {
+            key: round(getattr(self, key), 3) for key in ("steps_s", "recorded_s", "wall_s")
+        }
 
     def summary(self) -> str:
         head = (
             f"{self.out_path}: {self.converted} of {self.recordings} recordings converted "
-            f"({self.episodes} episodes, {self.steps} steps, {self.recorded_s:.1f} s recorded, "
-            f"{self.wall_s:.1f} s wall); {self.skipped_existing} already in the dataset, "
-            f"{self.failed} failed"
+            f"({self.episodes} episodes, {self.steps} steps = {self.steps_s:.1f} s at the grid "
+            f"rate, of {self.recorded_s:.1f} s recorded; {self.wall_s:.1f} s wall); "
+            f"{self.skipped_existing} already in the dataset, {self.failed} failed"
         )
         out = [head, *self.lines]
         for f in self.failures:
@@ -149,14 +165,25 @@ class BagConvertReport:
         return "\n".join(out)
 
 
-def _sync_line(name: str, sync: dict[str, Any], n_eps: int) -> str:
+# What the dataset holds instead when an optional topic is not in a recording.
+_ABSENT = {
+    "arm.command": "arm actions are the follower's next state",
+    "gripper.command": "gripper actions are the gripper's next state",
+    "base.command": "base actions are 0",
+    "base.state": "the state's base velocities are 0",
+}
+
+
+def _sync_line(result: RecordingResult, hz: float) -> str:
+    sync, name, n_eps = result.sync, result.recording.name, len(result.episodes)
     skew = sync.get("camera_skew_ms", {})
     dropped_frames = ", ".join(
         f"{cam} {sync['streams'][f'{cam}.color']['dropped_frames']}" for cam in CAMERA_NAMES
     )
     foreign = [r for r, s in sync["streams"].items() if s["clock"].get("foreign_clock")]
     parts = [
-        f"  {name}: {n_eps} episode(s), {sync['kept_steps']} of {sync['grid_steps']} steps kept",
+        f"  {name}: {n_eps} episode(s), {sync['kept_steps']} of {sync['grid_steps']} steps kept "
+        f"({sync['kept_steps'] / hz:.1f} s of {result.recorded_s:.1f} s recorded)",
         f"head-wrist skew max {skew.get('max_abs', '-')} ms",
         f"colour frames missing in the bag: {dropped_frames}",
     ]
@@ -168,9 +195,10 @@ def _sync_line(name: str, sync: dict[str, Any], n_eps: int) -> str:
         parts.append(f"gaps in {sorted(sync['stream_gaps'])}")
     if foreign:
         parts.append(f"re-based foreign clocks: {foreign}")
-    base = sync["actions"]["base"]["source"]
-    if base.startswith("none"):
-        parts.append("no base command topic: base actions are 0")
+    topics = result.episodes[0].meta["topics"] if result.episodes else {}
+    absent = [f"{role} ({what})" for role, what in _ABSENT.items() if topics.get(role, "") is None]
+    if absent:
+        parts.append("not recorded: " + ", ".join(absent))
     return "; ".join(parts)
 
 
@@ -252,7 +280,6 @@ class _Sink:
         from geohat_data.store.writer import EpisodeWriter
 
         report, bag_map = self.report, self.map
-        name = result.recording.name
         if not result.ok:
             report.failed += 1
             report.failures.append({"recording": str(result.recording.path), "error": result.error})
@@ -279,11 +306,24 @@ class _Sink:
             self.writer.append(ep)
             written += 1
             report.steps += ep.length
-            report.recorded_s += ep.length / bag_map.embodiment.control_hz
+            report.steps_s += ep.length / bag_map.embodiment.control_hz
         report.converted += 1
         report.episodes += written
+        report.recorded_s += result.recorded_s
         report.syncs[str(result.recording.path)] = result.sync
-        report.lines.append(_sync_line(name, result.sync, len(result.episodes)))
+        report.lines.append(_sync_line(result, bag_map.embodiment.control_hz))
+        self._note_crop_resize(result)
+
+    def _note_crop_resize(self, result: RecordingResult) -> None:
+        """The store's `cameras.<cam>.crop_resize` is the recordings' crop and resize while they
+        all share it, "varies" once one differs (e.g. 640x480 and 424x240 recordings in one
+        folder); each episode's metadata and per-step intrinsics hold its own."""
+        assert self.writer is not None
+        for cam, info in self.writer.attrs["cameras"].items():
+            have = info.get("crop_resize")
+            mine = json.loads(json.dumps(result.episodes[0].meta["cameras"][cam]))
+            if have is not None and have != CROP_RESIZE_VARIES and have != mine:
+                self.writer.set_camera_attr(cam, "crop_resize", CROP_RESIZE_VARIES)
 
     def close(self) -> None:
         if self.writer is not None:
