@@ -312,6 +312,32 @@ def test_parallel_conversion_writes_the_same_dataset(bags: dict[str, Any], tmp_p
     ]
 
 
+def test_worker_plan_follows_the_usable_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The default pool: from MIN_POOL_RECORDINGS recordings on, a worker per CPU this process
+    may run on (its affinity, not the machine's core count) but the writer's; --workers N
+    asks for N, 1 for this process alone."""
+    from geohat_data.sim import runtime
+    from geohat_data.sources.bags import convert as bag_convert
+    from geohat_data.sources.bags.convert import MIN_POOL_RECORDINGS, plan_workers
+
+    many = MIN_POOL_RECORDINGS + 5
+    monkeypatch.setattr(runtime.os, "cpu_count", lambda: 64)
+    monkeypatch.setattr(runtime.os, "sched_getaffinity", lambda pid: {2, 5}, raising=False)
+    assert runtime.usable_cpus() == 2
+    assert plan_workers(many) == 1
+    assert plan_workers(MIN_POOL_RECORDINGS) == 1
+    assert plan_workers(MIN_POOL_RECORDINGS - 1) == 0
+    monkeypatch.setattr(runtime.os, "sched_getaffinity", lambda pid: {3}, raising=False)
+    assert plan_workers(many) == 0  # one usable CPU: one process
+    monkeypatch.setattr(bag_convert, "usable_cpus", lambda: 8)
+    assert plan_workers(many) == 7 and plan_workers(MIN_POOL_RECORDINGS) == min(
+        7, MIN_POOL_RECORDINGS
+    )
+    assert plan_workers(many, workers=1) == 0
+    assert plan_workers(many, workers=3) == 3 and plan_workers(2, workers=3) == 2
+    assert plan_workers(1, workers=4) == 0
+
+
 def test_the_policy_trains_and_predicts_on_the_real_robot_dataset(bags: dict[str, Any]) -> None:
     # "the model works on it unchanged": the tiny CPU config, one loss and one prediction.
     import torch

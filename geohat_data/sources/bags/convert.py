@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from geohat_data.episode import CAMERA_NAMES, Episode
+from geohat_data.sim.runtime import usable_cpus
 from geohat_data.sources.bags import decode
 from geohat_data.sources.bags.align import NS
 from geohat_data.sources.bags.episodes import SOURCE_NAME, build_episodes
@@ -378,17 +379,7 @@ def convert_bags(
     sink = _Sink(out, bag_map, task, report)
     try:
         todo = _todo(recordings, sink.done, report, full_hash=full_hash)
-        cores = os.cpu_count() or 1
-        # By default the writer keeps one core: decoding on the others overlaps with writing.
-        # For a few recordings one process is faster: starting workers and filling the
-        # pipeline costs about one recording's decode (bench/bench_bags.py: 2 recordings
-        # 0.8x, 6 recordings 1.2x, 8 recordings 1.55x on 2 cores).
-        in_process = (
-            workers == 1
-            or (workers is None and (cores == 1 or len(todo) < MIN_POOL_RECORDINGS))
-            or len(todo) <= 1
-        )
-        n_workers = max(1, min(workers or cores - 1, len(todo) or 1))
+        n_workers = plan_workers(len(todo), workers)
         bar = tqdm(total=len(todo), desc="bags", unit="rec", disable=not progress)
 
         def consume(result: RecordingResult) -> None:
@@ -402,7 +393,7 @@ def convert_bags(
             jobs = [(rec, bag_map.spec, digest) for rec, digest in todo]
             for result in map_ordered(_ray_worker, jobs, ray):
                 consume(result)
-        elif in_process:
+        elif not n_workers:
             worker_init()
             for rec, digest in todo:
                 consume(convert_recording(rec, bag_map, digest=digest))
@@ -413,6 +404,21 @@ def convert_bags(
         sink.close()
     report.wall_s = time.perf_counter() - t_start
     return report
+
+
+def plan_workers(n_recordings: int, workers: int | None = None) -> int:
+    """Decoding worker processes for `n_recordings` to convert; 0: decode and write in this
+    process. `workers` 1 means this process, N > 1 that many workers; the default (None) is
+    one process for fewer than MIN_POOL_RECORDINGS recordings or a single usable CPU, else a
+    worker per usable CPU but one (the writer's). Usable CPUs are this process's affinity
+    (`os.sched_getaffinity`: taskset, containers and SLURM restrict it; `os.cpu_count()` does
+    not see that)."""
+    if workers is not None:
+        return 0 if workers <= 1 or n_recordings <= 1 else min(workers, n_recordings)
+    cpus = usable_cpus()
+    if cpus < 2 or n_recordings < MIN_POOL_RECORDINGS:
+        return 0
+    return min(cpus - 1, n_recordings)
 
 
 def _run_pool(
