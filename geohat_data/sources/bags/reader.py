@@ -372,8 +372,9 @@ def _zstd_codec() -> tuple[Callable[..., bytes], Callable[[Any, int], bytes]] | 
             return zstd.decompress(bytes(data))
 
     def head(data: Any, n: int) -> bytes:
-        # Decodes the first zstd block (<= 128 KiB) only, not the whole message.
-        with dctx.stream_reader(data, read_size=1 << 14) as stream:
+        # Decodes the first zstd block (<= 128 KiB) only, not the whole message. `data` is
+        # the message's bytes or an open sqlite3 blob (read 16 KiB at a time, left open).
+        with dctx.stream_reader(data, read_size=1 << 14, closefd=False) as stream:
             out = b""
             while len(out) < n and (more := stream.read(n - len(out))):
                 out += more
@@ -580,11 +581,11 @@ def _ros2_plan(conns: list[Any]) -> RawPlan | str:
     label = ", ".join(x for x in labels if x != "none") or "none"
 
     def messages(lazy: set[str]) -> Iterator[tuple[Any, int, Any]]:
-        if kind == "sqlite3":
-            raw = _sqlite_messages(plan, set() if per_message else lazy)
-        else:
-            raw = _mcap_messages(plan)
-        return _decompress_messages(raw, lazy, fmt) if per_message else raw
+        codec = MESSAGE_DECOMPRESSORS[fmt] if per_message else None
+        # A lazy sqlite3 row is read from its blob only as far as its head (or, compressed,
+        # its first zstd block) needs.
+        raw = _sqlite_messages(plan, lazy, codec) if kind == "sqlite3" else _mcap_messages(plan)
+        return _decompress_messages(raw, lazy, codec) if codec else raw
 
     return RawPlan(kind, label, messages)
 
@@ -614,17 +615,19 @@ class LazyBlob:
 
 
 class _SqliteBlob(LazyBlob):
-    """A sqlite3 row's data, read with blobopen when loaded."""
+    """A sqlite3 row's data, read with blobopen when loaded; with a per-message `codec`, its
+    head is decompressed from the blob's first compressed block, read from the open `blob`."""
 
-    __slots__ = ("_db", "_rowid")
+    __slots__ = ("_db", "_rowid", "_codec")
 
-    def __init__(self, head: bytes, db: _SqliteFile, rowid: int) -> None:
-        super().__init__(head)
-        self._db, self._rowid = db, rowid
+    def __init__(self, db: _SqliteFile, rowid: int, blob: Any, codec: Any = None) -> None:
+        super().__init__(codec[1](blob, self.HEAD_BYTES) if codec else blob.read(self.HEAD_BYTES))
+        self._db, self._rowid, self._codec = db, rowid, codec
 
     def load(self) -> bytes:
         with self._db.connection().blobopen("messages", "data", self._rowid, readonly=True) as b:
-            return b.read()
+            data = b.read()
+        return self._codec[0](data) if self._codec else data
 
 
 class _CompressedBlob(LazyBlob):
@@ -641,13 +644,20 @@ class _CompressedBlob(LazyBlob):
 
 
 def _decompress_messages(
-    messages: Iterator[tuple[Any, int, Any]], lazy: set[str], fmt: str
+    messages: Iterator[tuple[Any, int, Any]],
+    lazy: set[str],
+    codec: tuple[Callable[..., bytes], Callable[..., bytes]],
 ) -> Iterator[tuple[Any, int, Any]]:
-    """Per-message compression: lazy topics' messages as `_CompressedBlob`s, others whole."""
-    codec = MESSAGE_DECOMPRESSORS[fmt]
+    """Per-message compression: lazy topics' messages as `_CompressedBlob`s (unless the storage
+    gave a LazyBlob that decompresses already: a sqlite3 row), others whole."""
     decompress = codec[0]
     for conn, ts, raw in messages:
-        yield conn, ts, _CompressedBlob(raw, codec) if conn.topic in lazy else decompress(raw)
+        if isinstance(raw, LazyBlob):
+            yield conn, ts, raw
+        elif conn.topic in lazy:
+            yield conn, ts, _CompressedBlob(raw, codec)
+        else:
+            yield conn, ts, decompress(raw)
 
 
 # --------------------------------------------------------------------------------- sqlite3
@@ -677,7 +687,7 @@ class _SqliteFile:
 
 
 def _sqlite_messages(
-    plan: list[tuple[Any, dict[int, Any]]], lazy_topics: set[str]
+    plan: list[tuple[Any, dict[int, Any]]], lazy_topics: set[str], codec: Any = None
 ) -> Iterator[tuple[Any, int, bytes | LazyBlob]]:
     for storage, ids in plan:
         db = _SqliteFile(storage.path)
@@ -698,7 +708,7 @@ def _sqlite_messages(
             for rowid, topic_id, timestamp, raw in rows:
                 if raw is None and topic_id in lazy_ids:
                     with con.blobopen("messages", "data", rowid, readonly=True) as b:
-                        raw = _SqliteBlob(b.read(LazyBlob.HEAD_BYTES), db, rowid)
+                        raw = _SqliteBlob(db, rowid, b, codec)
                 yield ids[topic_id], timestamp, raw
         finally:
             db.close()
