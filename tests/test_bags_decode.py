@@ -284,3 +284,36 @@ def test_compressed_depth_header_is_the_transport_layout() -> None:
     payload = compressed_depth_png(np.ones((4, 4), np.uint16))
     fmt, a, b = struct.unpack_from("<iff", payload, 0)
     assert payload[12:20] == b"\x89PNG\r\n\x1a\n" and fmt == 1
+
+
+@pytest.mark.parametrize(
+    ("src", "out"),
+    [
+        ((640, 480), (128, 128)),
+        ((424, 240), (128, 128)),
+        ((1280, 720), (128, 128)),
+        ((424, 240), (160, 96)),
+        ((64, 48), (16, 16)),
+    ],
+)
+def test_grouped_area_resize_equals_the_reference_and_opencv(src, out) -> None:
+    """The colour path's grouped matrix products (`_AreaGroups`, where the factor allows) give
+    exactly `resize_rgb_area`'s and OpenCV INTER_AREA's pixels, on noise and on flat areas."""
+    import cv2
+
+    res = Resampler.build(src, out)
+    left, top, w, h = res.crop_box
+    for kind in ("noise", "flat"):
+        rgb = RNG.integers(0, 256, (src[1], src[0], 3), dtype=np.uint8)
+        if kind == "flat":
+            rgb = (rgb // 85 * 85).astype(np.uint8)
+        want = resize_rgb_area(np.ascontiguousarray(rgb[top : top + h, left : left + w]), out)
+        got = res.color(rgb)
+        assert got.dtype == np.uint8 and got.shape == (out[1], out[0], 3)
+        assert np.array_equal(got, want)
+        crop = rgb[top : top + h, left : left + w]
+        assert np.array_equal(got, cv2.resize(crop, out, interpolation=cv2.INTER_AREA))
+        assert np.array_equal(res.color(rgb[..., ::-1], bgr=True), want)
+    assert res._area_groups is not None
+    # An even factor could meet a tie that rounds either way: OpenCV's INTER_AREA does it.
+    assert Resampler.build((256, 256), (128, 128))._area_groups is None

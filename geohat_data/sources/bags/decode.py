@@ -335,6 +335,56 @@ def camera_info(msg: Any, topic: str) -> CameraInfo:
 
 
 # ------------------------------------------------------------------------------ resampling
+def _group_weights(n_in: int, n_out: int) -> np.ndarray | None:
+    """Integer area weights of one group of a downscale by n_in / n_out = p / q (reduced):
+    (q, p), row j the overlap of source pixel i with output j's footprint in 1/q pixels
+    (each row sums to p); the same for every group of p source pixels. None for upscales and
+    for p > 64 or even p (where the rounding below could differ from the float reference)."""
+    g = int(np.gcd(n_in, n_out))
+    p, q = n_in // g, n_out // g
+    if q > p or p > 64 or p % 2 == 0:
+        return None
+    i = np.arange(p)[None, :] * q
+    j = np.arange(q)[:, None] * p
+    w = np.minimum(i + q, j + p) - np.maximum(i, j)
+    return np.clip(w, 0, None).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class _AreaGroups:
+    """The area (box) filter as two small matrix products over groups of source pixels (480 ->
+    128 is 32 groups of 15 -> 4): the weights are integers, so the sums are exact in float32
+    and the mean's rounding is exact (odd p: never a tie), equal to `resize_rgb_area` and
+    OpenCV's INTER_AREA (tested), in about half of INTER_AREA's time."""
+
+    rows: np.ndarray  # (q_h, p_h)
+    cols: np.ndarray  # (p_w * 3, q_w * 3): the column weights for interleaved RGB
+    scale: np.float32  # 1 / (p_h * p_w)
+    out_size: tuple[int, int]
+
+    @classmethod
+    def build(cls, in_h: int, in_w: int, out_size: tuple[int, int]) -> _AreaGroups | None:
+        out_w, out_h = out_size
+        rows, cols = _group_weights(in_h, out_h), _group_weights(in_w, out_w)
+        if rows is None or cols is None:
+            return None
+        return cls(
+            rows,
+            np.kron(cols.T, np.eye(3, dtype=np.float32)),
+            np.float32(1.0 / (rows.shape[1] * cols.shape[1])),
+            (out_w, out_h),
+        )
+
+    def resize(self, rgb: np.ndarray) -> np.ndarray:
+        h, w = rgb.shape[:2]
+        out_w, out_h = self.out_size
+        p_h, p_w3 = self.rows.shape[1], self.cols.shape[0]
+        x = rgb.astype(np.float32).reshape(h // p_h, p_h, w * 3)
+        t = np.matmul(self.rows, x)  # (groups, q_h, w * 3): rows done
+        t = t.reshape(out_h * (w * 3 // p_w3), p_w3) @ self.cols  # columns done
+        return np.rint(t * self.scale).astype(np.uint8).reshape(out_h, out_w, 3)
+
+
 @dataclass(frozen=True)
 class Resampler:
     """Crop box (left, top, width, height) in source pixels and output (width, height)."""
@@ -388,12 +438,19 @@ class Resampler:
         """(out_h, out_w, 3) uint8 RGB: area (box) filter of the crop; `bgr` pixels are
         flipped to RGB after resizing."""
         crop = self._crop(pixels)
-        if _CV2 is not None:
+        area = self._area_groups
+        if area is not None and crop.ndim == 3 and crop.shape[2] == 3:
+            out = area.resize(crop)
+        elif _CV2 is not None:
             # INTER_AREA equals geometry.resize_rgb_area here (tested), ~4x faster.
             out = _CV2.resize(crop, self.out_size, interpolation=_CV2.INTER_AREA)
         else:
             out = resize_rgb_area(np.ascontiguousarray(crop), self.out_size)
         return np.ascontiguousarray(out[..., ::-1]) if bgr else out
+
+    @cached_property
+    def _area_groups(self) -> _AreaGroups | None:
+        return _AreaGroups.build(self.crop_box[3], self.crop_box[2], self.out_size)
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
         """(out_h, out_w), same dtype: never a blend of valid and invalid pixels."""
