@@ -125,3 +125,38 @@ def test_what_does_not_parse_exactly_is_left_to_rosbags(ros1: bool) -> None:
     assert parse_lowdim(raw + b"\0" * 16, msgtype, ros1) is None  # trailing bytes
     assert parse_lowdim(raw, "std_msgs/msg/Float64MultiArray", ros1) is None  # not handled
     assert "std_msgs/msg/Float64MultiArray" not in PARSED_TYPES
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_repeated_name_lists_parse_like_the_first(ros1: bool) -> None:
+    """Name lists remembered from earlier messages are reused only where the bytes and (CDR)
+    their alignment match: interleaved topics, frame ids of every length, a list that grows."""
+    ts = ROS1 if ros1 else ROS2
+    js, header, stamp = (
+        ts.types["sensor_msgs/msg/JointState"],
+        ts.types["std_msgs/msg/Header"],
+        ts.types["builtin_interfaces/msg/Time"],
+    )
+    lists = [["j1", "j2", "j3"], ["leader_a", "b"], ["j1", "j2", "j3", "j4"], ["j1", "j2"]]
+    for i in range(24):
+        names = lists[i % len(lists)]
+        msg = js(
+            header=header(
+                stamp=stamp(sec=i, nanosec=7),
+                frame_id="f" * (i % 6),
+                **({"seq": i} if ros1 else {}),
+            ),
+            name=names,
+            position=np.arange(len(names), dtype=np.float64) + i,
+            velocity=np.zeros(len(names)),
+            effort=np.zeros(0),
+        )
+        for little in (True,) if ros1 else (True, False):
+            raw = bytes(
+                ts.serialize_ros1(msg, js.__msgtype__)
+                if ros1
+                else ts.serialize_cdr(msg, js.__msgtype__, little_endian=little)
+            )
+            got = parse_lowdim(raw, js.__msgtype__, ros1)
+            assert got is not None and list(got.name) == names
+            np.testing.assert_array_equal(got.position, msg.position)

@@ -147,9 +147,27 @@ class _Cursor:
 _STRUCTS = {e + c: struct.Struct(e + c) for e in "<>" for c in ("I", "i", "d", "f", "6d")}
 # JointState name lists repeat verbatim in every message: decode each distinct one once.
 _NAMES: dict[bytes, tuple[str, ...]] = {}
+_RECENT_NAMES: list[tuple[int, bytes, tuple[str, ...]]] = []  # (phase, bytes, names), latest first
 
 
 def _names(c: _Cursor) -> tuple[str, ...]:
+    start = c.pos
+    # A topic's name list is the same bytes in every message: compare them with the lists
+    # seen last before walking the strings (the walk is a third of a JointState's parse).
+    # CDR pads to 4 bytes from the body's start: the same bytes parse alike at the same phase.
+    phase = start % 4 if c.cdr else 0
+    for key_phase, key, names in _RECENT_NAMES:
+        end = start + len(key)
+        if key_phase == phase and c.buf[start:end] == key:
+            c.pos = end
+            return names
+    names = _walk_names(c)
+    _RECENT_NAMES.insert(0, (phase, bytes(c.buf[start : c.pos]), names))
+    del _RECENT_NAMES[4:]
+    return names
+
+
+def _walk_names(c: _Cursor) -> tuple[str, ...]:
     start = c.pos
     count = c.uint32()
     for _ in range(count):
