@@ -200,6 +200,7 @@ def run_format(fmt: str, args: argparse.Namespace, data: Path, tmp: Path) -> dic
         rep = convert_bags(folder, out, workers=1, progress=False)
         assert rep.failed == 0 and rep.steps == steps, rep.summary()
 
+    end_to_end()  # once untimed: first-use costs (zarr's event loop, codecs) stay out
     lines = Lines()
     lines.add("baseline: bare rosbags read of every message", bare_read)
     lines.add("the converter's reader alone", raw_read, pinned=True)
