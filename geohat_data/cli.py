@@ -126,8 +126,8 @@ def validate(path: Path, as_json: bool, no_images: bool, deep: bool) -> None:
     "--workers",
     type=int,
     default=None,
-    help="ROS bags: processes decoding recordings while this one writes (default: cores - 1, "
-    "at least 1, from 3 recordings on; 1: decode and write in this process).",
+    help="ROS bags: processes decoding recordings while this one writes (default: usable CPUs "
+    "- 1, at least 1, from 6 recordings on; 1: decode and write in this process).",
 )
 @click.option(
     "--full-hash",

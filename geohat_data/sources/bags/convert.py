@@ -33,7 +33,14 @@ from geohat_data.sources.bags.reader import (
 from geohat_data.sources.bags.streams import read_streams
 from geohat_data.sources.bags.topic_map import BagMap, load_bag_map
 
-MIN_POOL_RECORDINGS = 3  # fewer to convert: the default works in one process
+# Fewer recordings to convert: the default works in one process. Measured with
+# `bench/bench_bags.py --formats mcap:zstd --workers-sweep 2,3,4,5,6` (10 s recordings, 2 usable
+# CPUs, load average 4-6): the pool of one worker beside the writer took 0.71x / 0.86x / 0.90x
+# / 0.84x the one-process speed (wall) for 2 / 3 / 4 / 5 recordings and 1.11x for 6, at 1.2-1.3x
+# the CPU seconds (the spawned worker's start); two workers on 2 CPUs were slower still
+# (0.55x-1.06x). Starting a worker costs more than a recording's overlap of decoding and
+# writing gains until about six of them.
+MIN_POOL_RECORDINGS = 6
 CROP_RESIZE_VARIES = "varies"  # the root crop_resize when recordings differ (see each episode)
 
 
@@ -348,9 +355,9 @@ def convert_bags(
     Recordings already in the dataset (same content digest, every segment present) are skipped,
     so a rerun after a crash or with new bags converts only what is missing. A bad recording is
     reported (file, topic, reason) and skipped; the others still convert. `workers` spawned
-    processes decode and align while this process writes (default: one per core but one, at
-    least one, once there are 3 or more recordings to convert; 1: everything in this process,
-    no pool). `ray` (a cluster.RayOptions): one Ray task per recording instead (the recordings
+    processes decode and align while this process writes (default, `plan_workers`: one per
+    usable CPU but one, at least one, once there are MIN_POOL_RECORDINGS or more recordings to
+    convert; 1: everything in this process, no pool). `ray` (a cluster.RayOptions): one Ray task per recording instead (the recordings
     must be at the same paths on every node), written here in input order as locally.
     `task` defaults to the existing dataset's task, else to the input folder's name.
     """
