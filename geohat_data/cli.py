@@ -373,6 +373,15 @@ def tasks(as_json: bool) -> None:
     default=None,
     help="Type of --expert-checkpoint (default: the task's expert type).",
 )
+@click.option(
+    "--action-noise",
+    default=None,
+    metavar="arm=S,base=S,corr_steps=K,burst_prob=P",
+    help="DART: execute the expert's action plus noise (std S in normalized units on the arm's "
+    "delta dims / the base's velocity dims; continuous with time constant K steps, or pushes held "
+    "K steps, started with probability P per quiet step) while recording the expert's own "
+    "action, so the demonstrations include corrections.",
+)
 @mshab_run_options()
 @ray_options()
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -394,6 +403,7 @@ def collect(
     split: str | None,
     allow_uneven_scenes: bool,
     check: bool,
+    action_noise: str | None,
     ray_opts: Any,
     no_progress: bool,
 ) -> None:
@@ -406,7 +416,11 @@ def collect(
     counts the task plan's scenes, prints the plan and exits 0 when ready, 2 otherwise."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
-    from geohat_data.sim.collector import CollectionMismatchError, plan_collection
+    from geohat_data.sim.collector import (
+        CollectionMismatchError,
+        parse_action_noise,
+        plan_collection,
+    )
     from geohat_data.sim.collector import collect as run_collect
     from geohat_data.sim.mshab_env import MSHABRequirementsError
     from geohat_data.sim.runtime import plan_run
@@ -414,6 +428,7 @@ def collect(
     from geohat_data.store.reader import StoreError
 
     try:
+        noise = parse_action_noise(action_noise)
         jobs = plan_collection(
             task_name,
             out=out,
@@ -426,6 +441,7 @@ def collect(
             workers=workers,
             num_envs=num_envs,
             check_requirements=not check,
+            action_noise=noise,
         )
     except MSHABRequirementsError as exc:
         _fail(str(exc))

@@ -209,6 +209,34 @@ def test_truncate_at_success_false_keeps_whole_episodes(tmp_path: Path) -> None:
     assert meta["attempt_steps"] == 15 and meta["truncated_at_success"] is False
 
 
+def test_action_noise_executes_perturbed_and_records_the_experts_actions(tmp_path: Path) -> None:
+    """DART: the env executes expert + noise, the store holds the expert's own actions."""
+    from geohat_data.sim.collector import CollectionMismatchError
+
+    task = get_task("builtin_pick_cube").replace(
+        truncate_at_success=False, max_steps=30, episode_filter={"type": "none"}
+    )
+    clean_spec = rollout_spec_for_task(task)
+    # A push from the very first step: burst_prob 1, 3 steps, then again.
+    noise = {"arm": 0.5, "base": 0.5, "corr_steps": 3.0, "burst_prob": 1.0}
+    noisy_spec = dataclasses.replace(clean_spec, action_noise=noise)
+    for name, spec in (("clean", clean_spec), ("noisy", noisy_spec)):
+        collect(spec, tmp_path / f"{name}.zarr", episodes=1, workers=0, progress=False)
+    clean = open_store(tmp_path / "clean.zarr").load_episode(0)
+    noisy_store = open_store(tmp_path / "noisy.zarr")
+    noisy = noisy_store.load_episode(0)
+    assert noisy_store.episode_meta(0)["action_noise"] == noise
+    assert noisy_store.attrs["collection"]["action_noise"] == noise
+    # Same seed, same first observation: the first recorded action is the expert's, without the
+    # push the env executed; from then on the pushed robot's states and the corrections differ.
+    np.testing.assert_array_equal(noisy.state[0], clean.state[0])
+    np.testing.assert_array_equal(noisy.action[0], clean.action[0])
+    assert not np.allclose(noisy.state[5], clean.state[5])
+    assert np.all(np.abs(noisy.action) <= 1.0)
+    with pytest.raises(CollectionMismatchError, match="action_noise"):
+        collect(clean_spec, tmp_path / "noisy.zarr", episodes=2, workers=0, progress=False)
+
+
 def test_env_batching_is_one_rule_for_collect_and_evaluate(tmp_path: Path) -> None:
     from geohat_data.sim.runtime import plan_env_batching
 

@@ -19,6 +19,13 @@ the episode's identity too and the run never repeats an episode either.
 Recorded actions are the executed ones: the expert's action clipped to [-1, 1] (every Fetch
 controller clips its normalized input the same way, so execution is identical) with the head
 dims zeroed where the task says so (MS-HAB's FetchActionWrapper).
+
+Action noise (`RolloutSpec.action_noise`, `collect --action-noise`; DART, Laskey et al. 2017):
+the env executes the expert's action plus temporally correlated Gaussian noise on the delta and
+velocity dims, while the recorded action stays the expert's own (clipped) one. The expert, a
+closed-loop controller over privileged state, corrects the deviation the noise causes, so the
+demonstrations show the corrective actions of states slightly off the expert's own path: the
+states a learned policy drifts into. Each episode's noise is drawn from its seed.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import importlib
 import queue
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +85,10 @@ class RolloutSpec:
     # The task's num_envs per sim backend and its declared backend (for plan_env_batching).
     num_envs_table: dict[str, int] = field(default_factory=lambda: {"cpu": 2})
     declared_backend: str = "auto"
+    # DART noise on the executed actions (see the module docstring and `parse_action_noise`):
+    # {"arm": std, "base": std, "corr_steps": k, "burst_prob": p} in normalized action units;
+    # None = execute the expert's action as is.
+    action_noise: dict[str, float] | None = None
 
     @property
     def sim_backend(self) -> str:
@@ -268,6 +279,94 @@ def executed_actions(raw: Any, spec: RolloutSpec) -> tuple[np.ndarray, np.ndarra
     return executed, np.sum(executed != raw, axis=1)
 
 
+# Seed-stream tag of the action noise (distinct from every other per-episode stream).
+_ACTION_NOISE_STREAM = 0xDA27
+
+
+def parse_action_noise(text: str | None) -> dict[str, float] | None:
+    """'arm=0.1,base=0.15,corr_steps=10' -> {"arm": 0.1, "base": 0.15, "corr_steps": 10.0,
+    "burst_prob": 0.0}; None or '' -> None. Unnamed keys default to arm 0, base 0, corr_steps 1
+    (white noise), burst_prob 0 (continuous noise). ValueError for unknown keys or bad values."""
+    if not text:
+        return None
+    out = {"arm": 0.0, "base": 0.0, "corr_steps": 1.0, "burst_prob": 0.0}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        key = key.strip()
+        if key not in out:
+            raise ValueError(
+                f"action noise key {key!r}: expected arm, base, corr_steps or burst_prob"
+            )
+        out[key] = float(value)
+    if out["arm"] < 0 or out["base"] < 0 or out["corr_steps"] < 1:
+        raise ValueError(f"action noise {text!r}: stds must be >= 0 and corr_steps >= 1")
+    if not 0 <= out["burst_prob"] <= 1:
+        raise ValueError(f"action noise {text!r}: burst_prob is a probability per step")
+    return out
+
+
+class ActionNoise:
+    """Per-env noise over the action dims (see RolloutSpec.action_noise): std `arm` on the arm
+    subspace's delta dims, `base` on the base dims, 0 on absolute ones (the gripper) and on
+    zeroed head dims; restarted at each episode from its seed.
+
+    Continuous (burst_prob 0): an Ornstein-Uhlenbeck process with time constant corr_steps.
+    Bursts (burst_prob p > 0): quiet, and at each quiet step with probability p a push starts:
+    one Gaussian offset held for corr_steps steps, then quiet again. Pushes displace the robot by
+    as much as a policy's errors do while leaving the expert quiet time to recover and to meet
+    the tight thresholds of its fine phases (continuous noise of that size keeps it from
+    finishing: 2 of 11 pick attempts succeeded with arm 0.2, base 0.15, corr_steps 8)."""
+
+    def __init__(self, cfg: Mapping[str, float], spec: RolloutSpec, num_envs: int) -> None:
+        emb = spec_embodiment(spec)
+        sigma = np.zeros(emb.action_dim, dtype=np.float64)
+        kinds = emb.action_kinds
+        for d in emb.arm_dims:
+            if kinds[d] != "absolute":
+                sigma[d] = float(cfg.get("arm", 0.0))
+        for d in emb.base_dims:
+            if kinds[d] != "absolute":
+                sigma[d] = float(cfg.get("base", 0.0))
+        if spec.zero_head_actions:
+            sigma[list(spec.head_action_dims)] = 0.0
+        self.sigma = sigma
+        self.corr_steps = float(cfg.get("corr_steps", 1.0))
+        self.decay = float(np.exp(-1.0 / self.corr_steps))
+        self.burst_prob = float(cfg.get("burst_prob", 0.0))
+        self.state = np.zeros((num_envs, emb.action_dim))
+        self.left = np.zeros(num_envs, dtype=np.int64)  # steps left in the current burst
+        self.rngs: list[np.random.Generator | None] = [None] * num_envs
+
+    def reset(self, i: int, seed: int) -> None:
+        self.state[i] = 0.0
+        self.left[i] = 0
+        self.rngs[i] = np.random.default_rng([int(seed), _ACTION_NOISE_STREAM])
+
+    def _advance(self, i: int, rng: np.random.Generator) -> None:
+        if self.burst_prob <= 0:
+            eps = rng.standard_normal(self.sigma.shape[0])
+            a = self.decay
+            self.state[i] = a * self.state[i] + np.sqrt(1.0 - a * a) * self.sigma * eps
+        elif self.left[i] > 0:
+            self.left[i] -= 1
+            if self.left[i] == 0:
+                self.state[i] = 0.0
+        elif rng.random() < self.burst_prob:
+            self.state[i] = self.sigma * rng.standard_normal(self.sigma.shape[0])
+            self.left[i] = max(1, int(round(self.corr_steps)))
+
+    def __call__(self, executed: np.ndarray, active: list[int]) -> np.ndarray:
+        """The actions to send: `executed` plus this step's noise, clipped to [-1, 1]."""
+        out = executed.astype(np.float32, copy=True)
+        for i in active:
+            rng = self.rngs[i]
+            if rng is None:
+                continue
+            self._advance(i, rng)
+            out[i] += self.state[i].astype(np.float32)
+        return np.clip(out, -1.0, 1.0)
+
+
 class _CollectHooks:
     """The collector's side of the episode loop: the expert acts, the recorder records, the
     episode filter judges, results go to `emit`."""
@@ -285,6 +384,8 @@ class _CollectHooks:
         self.history = InfoHistory(num_envs) if self.judge is not None else None
         self.clipped = np.zeros(num_envs, dtype=np.int64)
         self.running: set[int] = set()
+        self.noise = ActionNoise(spec.action_noise, spec, num_envs) if spec.action_noise else None
+        self.expert_actions: np.ndarray | None = None
 
     def on_start(self, obs: Any, reset_ids: list[int], started_slots: dict[int, Slot]) -> None:
         started = list(started_slots)
@@ -292,6 +393,9 @@ class _CollectHooks:
         self.recorder.observe(obs, started)
         self.clipped[started] = 0
         self.running |= set(started)
+        if self.noise is not None:
+            for i, slot in started_slots.items():
+                self.noise.reset(i, int(slot.job))
         if self.history is not None:
             self.history.begin(started)
             self.history.trim(self.running)
@@ -300,12 +404,17 @@ class _CollectHooks:
         raw = np.asarray(self.expert.act(self.env, obs), dtype=np.float32)
         executed, clipped = executed_actions(raw.reshape(len(self.clipped), -1), self.spec)
         self.clipped += clipped
-        return executed
+        if self.noise is None:
+            return executed
+        # DART: the env executes a perturbed action, the expert's own is recorded.
+        self.expert_actions = executed
+        return self.noise(executed, active)
 
     def on_step(
         self, actions: np.ndarray, obs: Any, info: Any, success: np.ndarray, active: list[int]
     ) -> None:
-        self.recorder.act(actions, success, active)
+        recorded = actions if self.noise is None else self.expert_actions
+        self.recorder.act(recorded, success, active)
         if self.history is not None:
             self.history.append(info)
 
@@ -333,6 +442,8 @@ class _CollectHooks:
             "truncated_at_success": bool(k is not None and spec.truncate_at_success),
             "actions_clipped": int(self.clipped[i]),
         }
+        if spec.action_noise:
+            meta["action_noise"] = dict(spec.action_noise)
         if label is not None:
             meta["mshab_label"] = label
         key = scene = None
@@ -538,7 +649,7 @@ class _Ledger:
     the seeds and episodes already tried (never repeated), episodes per scene. Seeded from the
     store's `collection` attribute and committed episodes, so a resumed run goes on from them."""
 
-    RUN_KEYS = ("seed_start", "shard", "num_shards", "env_id")
+    RUN_KEYS = ("seed_start", "shard", "num_shards", "env_id", "action_noise")
 
     def __init__(self, record: dict[str, Any], prior: Any, metas: list[dict[str, Any]]) -> None:
         prior = prior or {}
@@ -651,6 +762,7 @@ def collect(
         "shard": shard,
         "num_shards": num_shards,
         "max_steps": spec.max_steps,
+        "action_noise": spec.action_noise,
     }
     t_start = time.perf_counter()
     with EpisodeWriter(
@@ -944,11 +1056,13 @@ def plan_collection(
     workers: int | None = None,
     num_envs: int | None = None,
     check_requirements: bool = True,
+    action_noise: dict[str, float] | None = None,
 ) -> list[CollectJob]:
     """The stores a `collect` of a task or pool writes (one per task; default
     data/<task>.zarr, a pool's into the folder `out`), each checked before anything is made:
     MS-HAB requirements (MSHABRequirementsError, unless `check_requirements` is False, as for
-    `--check`, which reports them itself) and the env batching (ValueError).
+    `--check`, which reports them itself) and the env batching (ValueError). `action_noise`
+    (`parse_action_noise`) goes into every spec.
     ConfigError for an unknown task or a bad --split / --expert-type."""
     from geohat_data.sim.tasks import load_catalog
 
@@ -970,6 +1084,8 @@ def plan_collection(
             expert_checkpoint=expert_checkpoint,
             sim_backend=sim_backend,
         )
+        if action_noise is not None:
+            spec = replace(spec, action_noise=dict(action_noise))
         jobs.append(CollectJob(task, spec, target))
     if check_requirements:
         for job in jobs:
