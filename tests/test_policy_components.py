@@ -11,6 +11,7 @@ import torch.nn.functional as F  # noqa: N812 (PyTorch's conventional alias)
 from geohat_data.policy.config import DiffusionConfig
 from geohat_data.policy.decoder import (
     HybridWholeBodyDecoder,
+    _topk_mask,
     action_self_mask,
     timestep_block_mask,
     topk_attention,
@@ -165,6 +166,24 @@ def test_topk_attention_is_full_attention_when_k_covers_all_keys() -> None:
     torch.testing.assert_close(topk_attention(q, k, v, 64, valid), masked_full)
     # K larger than the valid keys but smaller than all keys: only valid ones are used.
     torch.testing.assert_close(topk_attention(q, k, v, 25, valid), masked_full)
+
+
+def test_topk_mask_of_the_cpu_path_equals_torch_topk() -> None:
+    g = torch.Generator().manual_seed(3)
+    scores = torch.randn(3, 4, 32, 162, generator=g)
+    scores[0, :, :, 100:] = float("-inf")  # invalid keys, as topk_attention masks them
+    for top_k in (1, 64, 161):
+        idx = scores.topk(top_k, dim=-1, sorted=False).indices
+        ref = torch.zeros_like(scores, dtype=torch.bool).scatter_(-1, idx, True)
+        ours = _topk_mask(scores, top_k)
+        finite = torch.isfinite(scores)
+        # Where a row has fewer valid keys than top_k both pick -inf ones (masked afterwards):
+        # compare on the valid keys, and the count on rows with enough of them.
+        assert torch.equal(ours & finite, ref & finite)
+        assert (ours[1:].sum(-1) == top_k).all()
+    # Ties at the k-th value keep every tied key.
+    tied = torch.tensor([[3.0, 1.0, 2.0, 2.0, 0.0]])
+    assert _topk_mask(tied, 2).tolist() == [[True, False, True, True, False]]
 
 
 def test_topk_attention_gradients_match_the_gather_reference() -> None:
