@@ -63,13 +63,22 @@ class FourierSpatialEncoder(nn.Module):
             dim=-1,
         )
 
-    def forward(
+    def statistics(
         self, pointmap: torch.Tensor, valid: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-patch mean valid point (B, N, 3) and valid ratio (B, N), float32."""
         # float32 statistics whatever the autocast dtype: they are means of small coordinates.
         mean_point, valid_ratio = patch_statistics(
             pointmap.float(), valid.bool(), patch_size=self.patch_size
         )
-        mean_point = mean_point.to(pointmap.device)
-        valid_ratio = valid_ratio.to(pointmap.device)
-        return self.mlp(self.patch_inputs(mean_point, valid_ratio)), valid_ratio
+        return mean_point.to(pointmap.device), valid_ratio.to(pointmap.device)
+
+    def encode(self, mean_point: torch.Tensor, valid_ratio: torch.Tensor) -> torch.Tensor:
+        """F_g from the patch statistics: (B, N, 3), (B, N) -> (B, N, out_dim)."""
+        return self.mlp(self.patch_inputs(mean_point, valid_ratio))
+
+    def forward(
+        self, pointmap: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        mean_point, valid_ratio = self.statistics(pointmap, valid)
+        return self.encode(mean_point, valid_ratio), valid_ratio

@@ -197,38 +197,70 @@ class GeoHATPolicy(nn.Module):
         return counts
 
     # ------------------------------------------------------------------ observation side
-    def _view_batch(self, obs: Mapping[str, Any], key: str, ndim: int) -> torch.Tensor:
-        """obs[key][cam] for every camera, stacked camera-major: (V * B, ...)."""
+    def _view(self, obs: Mapping[str, Any], key: str, cam: str, ndim: int) -> torch.Tensor:
+        """obs[key][cam] as a tensor, checked to have `ndim` dims."""
         group = obs.get(key)
         if not isinstance(group, Mapping):
             raise ValueError(f"observation has no '{key}' dict of cameras (keys: {sorted(obs)})")
-        tensors = []
-        for cam in self.camera_names:
-            if cam not in group:
-                raise ValueError(
-                    f"observation['{key}'] has no camera '{cam}' (has {sorted(group)})"
-                )
-            x = torch.as_tensor(group[cam])
-            if x.ndim != ndim:
-                raise ValueError(
-                    f"observation['{key}']['{cam}'] must have {ndim} dims, got {tuple(x.shape)}"
-                )
-            tensors.append(x)
-        return torch.cat(tensors, dim=0)
+        if cam not in group:
+            raise ValueError(f"observation['{key}'] has no camera '{cam}' (has {sorted(group)})")
+        x = torch.as_tensor(group[cam])
+        if x.ndim != ndim:
+            raise ValueError(
+                f"observation['{key}']['{cam}'] must have {ndim} dims, got {tuple(x.shape)}"
+            )
+        return x
 
-    def _normalized_rgb(self, rgb: torch.Tensor) -> torch.Tensor:
-        if rgb.shape[1] != 3:
+    def _view_batch(self, obs: Mapping[str, Any], key: str, ndim: int) -> torch.Tensor:
+        """obs[key][cam] for every camera, stacked camera-major: (V * B, ...)."""
+        return torch.cat([self._view(obs, key, cam, ndim) for cam in self.camera_names], dim=0)
+
+    def _normalized_rgb(self, rgb: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """ImageNet-normalized float RGB of (B, 3, H, W) uint8 (0..255) or float ([0, 1]) images,
+        as one multiply-add per pixel (x * 1 / (255 std) - mean / std), written into `out` if
+        given: a third of the passes over the images of (x / 255 - mean) / std."""
+        if rgb.ndim != 4 or rgb.shape[1] != 3:
             raise ValueError(f"rgb must be (B, 3, H, W) channels-first, got {tuple(rgb.shape)}")
         x = rgb.to(self.rgb_mean.device)
-        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-        return (x - self.rgb_mean) / self.rgb_std
+        inv_std = 1.0 / self.rgb_std
+        scale = inv_std / 255.0 if x.dtype == torch.uint8 else inv_std
+        x = x.float() if x.dtype != torch.float32 else x
+        if out is None:
+            return torch.addcmul(-self.rgb_mean * inv_std, x, scale)
+        return torch.addcmul(-self.rgb_mean * inv_std, x, scale, out=out)
+
+    def _normalized_views(self, obs: Mapping[str, Any]) -> torch.Tensor:
+        """Normalized RGB of every camera, camera-major (V * B, 3, H, W), each view written
+        straight into its slice (no concatenated uint8 copy first)."""
+        group = obs.get("rgb")
+        if not isinstance(group, Mapping):
+            raise ValueError(f"observation has no 'rgb' dict of cameras (keys: {sorted(obs)})")
+        views = []
+        for cam in self.camera_names:
+            if cam not in group:
+                raise ValueError(f"observation['rgb'] has no camera '{cam}' (has {sorted(group)})")
+            x = torch.as_tensor(group[cam])
+            if x.ndim != 4:
+                raise ValueError(
+                    f"observation['rgb']['{cam}'] must have 4 dims, got {tuple(x.shape)}"
+                )
+            views.append(x)
+        shape = tuple(views[0].shape)
+        if any(tuple(x.shape) != shape for x in views):
+            raise ValueError(f"cameras' rgb differ in shape: {[tuple(x.shape) for x in views]}")
+        B = shape[0]
+        out = torch.empty(
+            (len(views) * B, *shape[1:]), dtype=torch.float32, device=self.rgb_mean.device
+        )
+        for i, x in enumerate(views):
+            self._normalized_rgb(x, out=out[i * B : (i + 1) * B])
+        return out
 
     def encode_observation(self, obs: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
         """Fused visual tokens of all views, (B, V * M, d), and their key validity (B, V * M)."""
-        rgb = self._view_batch(obs, "rgb", 4)
+        images = self._normalized_views(obs)
         V = len(self.camera_names)
-        B = rgb.shape[0] // V
-        images = self._normalized_rgb(rgb)
+        B = images.shape[0] // V
         if any(p.requires_grad for p in self.backbone.parameters()):
             features = self.backbone(images)
         else:
@@ -238,17 +270,24 @@ class GeoHATPolicy(nn.Module):
         semantic = self.visual_proj(features)
         geometric = valid_ratio = None
         if self.fourier is not None:
-            pointmap = self._view_batch(obs, "pointmap", 4).to(semantic.device)
-            valid = self._view_batch(obs, "pointmap_valid", 3).to(semantic.device)
-            if tuple(pointmap.shape[1:3]) != tuple(rgb.shape[2:]) or tuple(
-                valid.shape[1:]
-            ) != tuple(rgb.shape[2:]):
-                raise ValueError(
-                    f"pointmap {tuple(pointmap.shape)} / pointmap_valid {tuple(valid.shape)} do not "
-                    f"match rgb {tuple(rgb.shape)} (expected (B, H, W, 3) and (B, H, W))"
-                )
-            geometric, valid_ratio = self.fourier(pointmap, valid)
-            geometric = geometric.to(semantic.dtype)
+            # Per view, then the small per-patch results joined: no concatenated copy of the
+            # full-resolution PointMaps.
+            stats = []
+            for cam in self.camera_names:
+                pointmap = self._view(obs, "pointmap", cam, 4).to(semantic.device)
+                valid = self._view(obs, "pointmap_valid", cam, 3).to(semantic.device)
+                if tuple(pointmap.shape[:3]) != (B, *images.shape[2:]) or tuple(
+                    valid.shape
+                ) != (B, *images.shape[2:]):
+                    raise ValueError(
+                        f"pointmap {tuple(pointmap.shape)} / pointmap_valid {tuple(valid.shape)} "
+                        f"of camera '{cam}' do not match rgb {(B, *images.shape[1:])} (expected "
+                        "(B, H, W, 3) and (B, H, W))"
+                    )
+                stats.append(self.fourier.statistics(pointmap, valid))
+            mean_point = torch.cat([m for m, _ in stats], dim=0)
+            valid_ratio = torch.cat([r for _, r in stats], dim=0)
+            geometric = self.fourier.encode(mean_point, valid_ratio).to(semantic.dtype)
         tokens, key_valid = self.fusion(semantic, geometric, valid_ratio)
         M, d = tokens.shape[1], tokens.shape[2]
         tokens = tokens.reshape(V, B, M, d)
