@@ -127,7 +127,11 @@ class GeoHATLitModule(pl.LightningModule):
         self.log("train/loss_base", out["loss_base"], batch_size=bs)
         return out["loss"]
 
-    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+    def optimizer_step(self, *args: Any, **kwargs: Any) -> None:
+        # The EMA follows each optimizer step right away, inside the training step: updated in
+        # on_train_batch_end it ran after the callbacks' hooks, so a checkpoint written at step
+        # k (ModelCheckpoint, every_n_train_steps) held the EMA of step k - 1.
+        super().optimizer_step(*args, **kwargs)
         if self.ema is not None:
             self._ema_to_device()
             self.ema.step(self._trainable)
