@@ -164,14 +164,23 @@ def test_rerun_resumes_the_step_count_and_ema(store: Path, tmp_path: Path) -> No
     from geohat_data.config import ConfigError
     from geohat_data.training import read_checkpoint, train
 
-    common = {"batch_size": 8, "num_workers": 0, "progress": False, "overrides": FAST}
+    sets = {**FAST, "training.checkpoint_every_steps": 2, "training.log_every_steps": 1}
+    common = {"batch_size": 8, "num_workers": 0, "progress": False, "overrides": sets}
     first = train(store, CONFIG, tmp_path, max_steps=6, **common)
     assert first.global_step == 6 and first.start_step == 0
     assert read_checkpoint(first.checkpoint).meta["ema"]["state"]["optimization_step"] == 6
 
-    second = train(store, CONFIG, tmp_path, max_steps=10, **common)
+    second = train(store, CONFIG, tmp_path, max_steps=10, keep_checkpoints=True, **common)
     assert second.start_step == 6 and second.global_step == 10 and second.steps_this_run == 4
     assert [s for s, _ in second.loss_history] == [7, 8, 9, 10]
+    # keep_checkpoints kept the step checkpoints of the second start (8 and 10); both starts'
+    # metrics are read back and plotted into curves.png.
+    kept = sorted(p.name for p in (tmp_path / "checkpoints").glob("step*.ckpt"))
+    assert kept == ["step0000008.ckpt", "step0000010.ckpt"], kept
+    from geohat_data.training.train import read_metrics
+
+    assert "train/loss" in read_metrics(tmp_path)
+    assert (tmp_path / "curves.png").stat().st_size > 0
     meta = read_checkpoint(second.checkpoint).meta
     assert meta["global_step"] == 10 and meta["ema"]["state"]["optimization_step"] == 10
     assert json.loads((tmp_path / "train_summary.json").read_text())["global_step"] == 10

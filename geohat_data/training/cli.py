@@ -131,6 +131,12 @@ def _devices(value: str) -> int | str:
     help="Where the training data lives: RAM, or a memory-mapped disk cache "
     "(auto: RAM while it takes under a quarter of it).",
 )
+@click.option(
+    "--keep-checkpoints",
+    is_flag=True,
+    help="Keep every training/checkpoint_every_steps checkpoint (checkpoints/stepNNNNNNN.ckpt), "
+    "to evaluate success against training time; default: last.ckpt and best.ckpt only.",
+)
 @click.option("--no-resume", is_flag=True, help="Refuse to continue a run already in --out.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def train_cmd(
@@ -148,6 +154,7 @@ def train_cmd(
     num_workers: int | None,
     backbone_weights: Path | None,
     cache: str,
+    keep_checkpoints: bool,
     no_resume: bool,
     no_progress: bool,
 ) -> None:
@@ -177,6 +184,7 @@ def train_cmd(
             cache=cache,
             resume=not no_resume,
             progress=not no_progress,
+            keep_checkpoints=keep_checkpoints,
         )
     except KeyboardInterrupt:
         click.echo(f"\ninterrupted: rerun the same command to resume from {out_dir}", err=True)

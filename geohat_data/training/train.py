@@ -238,6 +238,7 @@ def train(
     resume: bool = True,
     progress: bool = True,
     max_time_s: float | None = None,
+    keep_checkpoints: bool = False,
     callbacks: Sequence[Any] = (),
 ) -> TrainResult:
     """Train GeoHAT on `dataset_paths` with `config` (a pipelines/train name, a file, or a dict
@@ -262,6 +263,9 @@ def train(
         resume: continue from <out_dir>/checkpoints/last.ckpt when it exists; False refuses to
             touch a folder that already holds one.
         max_time_s: stop after this much wall time (the checkpoint is still written).
+        keep_checkpoints: keep every checkpoint_every_steps checkpoint as
+            checkpoints/stepNNNNNNN.ckpt (to evaluate success against training time); by
+            default only last.ckpt (and best.ckpt) remain.
 
     Returns a TrainResult; the checkpoint alone rebuilds the policy (`load_policy`).
     """
@@ -335,6 +339,7 @@ def train(
         limit_val_batches=limit_val_batches,
         progress=progress,
         callbacks=callbacks,
+        keep_checkpoints=keep_checkpoints,
     )
     total_steps = training.max_steps
     if start_step >= total_steps:
@@ -374,7 +379,66 @@ def train(
         summary = result.to_dict()
         summary.pop("loss_history")
         (out / "train_summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        try:
+            write_curves(out)
+        except Exception as exc:  # a plot, never a reason to fail a finished run
+            warnings.warn(f"{out}: no curves.png ({exc})", stacklevel=2)
     return result
+
+
+def read_metrics(out_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """Every logged metric of a run folder (all starts: logs/version_*/metrics.csv), as
+    (step, value) pairs sorted by step; a resumed start overrides the steps it repeats."""
+    import csv
+
+    series: dict[str, dict[int, float]] = {}
+    versions = sorted(
+        Path(out_dir, "logs").glob("version_*/metrics.csv"),
+        key=lambda p: int(p.parent.name.split("_")[-1]),
+    )
+    for path in versions:
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                step = int(float(row.get("step") or 0))
+                for key, value in row.items():
+                    if key in ("step", "epoch") or value in (None, ""):
+                        continue
+                    series.setdefault(key, {})[step] = float(value)
+    return {k: sorted(v.items()) for k, v in series.items()}
+
+
+def write_curves(out_dir: str | Path) -> Path:
+    """<out_dir>/curves.png: train and validation losses, validation action MSE and the
+    learning rate against the step, from the run's metrics.csv files."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = read_metrics(out_dir)
+    panels = [
+        ("loss", ["train/loss", "val/loss"], True),
+        ("val action MSE (normalized)", ["val/action_mse"], True),
+        ("learning rate", [k for k in metrics if k.startswith("lr")], False),
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6))
+    for ax, (title, keys, log) in zip(axes, panels, strict=True):
+        for key in keys:
+            if key in metrics:
+                steps, values = zip(*metrics[key], strict=True)
+                ax.plot(steps, values, label=key, marker="." if len(steps) < 30 else None)
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        if log and ax.has_data():
+            ax.set_yscale("log")
+        if ax.has_data():
+            ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(out_dir) / "curves.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
 
 def pl_seed(seed: int) -> None:
@@ -436,6 +500,7 @@ def _make_trainer(
     limit_val_batches: int | float,
     progress: bool,
     callbacks: Sequence[Any],
+    keep_checkpoints: bool = False,
 ) -> tuple[Any, Any]:
     """(Lightning Trainer, throughput monitor) of a run: periodic and best checkpoints, the
     learning rate and CSV logs, validation every val_every_steps."""
@@ -450,7 +515,7 @@ def _make_trainer(
             filename="step{step:07d}",
             auto_insert_metric_name=False,
             save_last=True,
-            save_top_k=0,
+            save_top_k=-1 if keep_checkpoints else 0,
             every_n_train_steps=training.checkpoint_every_steps,
         ),
         LearningRateMonitor(logging_interval="step"),
