@@ -201,6 +201,26 @@ def test_rerun_resumes_the_step_count_and_ema(store: Path, tmp_path: Path) -> No
         train(store, CONFIG, tmp_path, max_steps=12, resume=False, **common)
 
 
+def test_last_checkpoint_holds_the_final_step(store: Path, tmp_path: Path) -> None:
+    """max_steps need not be a checkpoint step: last.ckpt still holds the end of training."""
+    from geohat_data.training import read_checkpoint, train
+
+    result = train(
+        store,
+        CONFIG,
+        tmp_path,
+        max_steps=6,
+        batch_size=8,
+        num_workers=0,
+        progress=False,
+        final_validation=False,
+        overrides={**FAST, "training.checkpoint_every_steps": 4},
+    )
+    loaded = read_checkpoint(result.checkpoint)
+    assert loaded.global_step == 6
+    assert loaded.meta["ema"]["state"]["optimization_step"] == 6
+
+
 def test_resume_refuses_stores_whose_statistics_changed(store: Path, tmp_path: Path) -> None:
     import shutil
 

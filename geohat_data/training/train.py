@@ -351,6 +351,11 @@ def train(
             # schedule and EMA are restored); Lightning warns about exactly that.
             warnings.filterwarnings("ignore", message=".*dataloader is not resumable.*")
             trainer.fit(module, datamodule=dm, ckpt_path=str(last) if start_step else None)
+        # ModelCheckpoint writes last.ckpt every checkpoint_every_steps (and at validations):
+        # a run whose max_steps (or max_time) is not such a step ended with last.ckpt holding
+        # an earlier step, e.g. 3000 of 3185, without the end of the cosine schedule. The final
+        # state is written here (on every rank; Lightning writes it from rank 0).
+        trainer.save_checkpoint(str(last))
         train_loss = _metric(trainer, "train/loss")
     val_loss = val_mse = None
     if final_validation and dm.has_val and start_step < total_steps:
