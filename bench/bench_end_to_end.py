@@ -92,6 +92,7 @@ def _train_variant(
         run_dir,
         max_steps=plan["max_steps"],
         max_time_s=1.2 * args.minutes * 60,
+        keep_checkpoints=args.keep_checkpoints,
         **common,
     )
     print(f"[{name}] {result.summary()}")
@@ -114,7 +115,9 @@ def main() -> None:
     ap.add_argument("--task", default="builtin_pick_cube")
     ap.add_argument("--demos", type=int, default=200)
     ap.add_argument("--minutes", type=float, default=30.0, help="Training time per variant.")
-    ap.add_argument("--episodes", type=int, default=50, help="Evaluation episodes per run.")
+    ap.add_argument(
+        "--episodes", type=int, default=50, help="Evaluation episodes per run (0: train only)."
+    )
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--config", default="geohat_cpu_tiny")
     ap.add_argument("--batch-size", type=int, default=None)
@@ -129,6 +132,11 @@ def main() -> None:
         default=[],
         metavar="KEY=VALUE",
         help="Config override for both variants, e.g. training.optimizer.lr=1e-3.",
+    )
+    ap.add_argument(
+        "--keep-checkpoints",
+        action="store_true",
+        help="Keep every checkpoint of the training runs (to evaluate success against time).",
     )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
@@ -168,6 +176,10 @@ def main() -> None:
     }
     for name in [v for v in args.variants.split(",") if v]:
         out = _train_variant(name, VARIANTS[name], store, args, work)
+        if args.episodes < 1:
+            results["variants"][name] = out
+            (work / "results.json").write_text(json.dumps(results, indent=2, default=str))
+            continue
         t = time.perf_counter()
         ev = evaluate(
             out["checkpoint"],
@@ -204,6 +216,10 @@ def main() -> None:
     )
     print("-" * 75)
     for name, out in results["variants"].items():
+        if "eval" not in out:
+            print(f"{name:<12} | {out['train']['global_step']:>6} | "
+                  f"{out['train_wall_s'] / 60:>9.1f} | (not evaluated)")
+            continue
         tr, ev = out["train"], out["eval"]
 
         def f(x: Any) -> str:
@@ -215,7 +231,7 @@ def main() -> None:
             f"{100 * ev['mean']:>5.1f} ± {100 * ev['std']:>4.1f}"
         )
     v = results["variants"]
-    if "geohat" in v and "no_geometry" in v:
+    if "eval" in v.get("geohat", {}) and "eval" in v.get("no_geometry", {}):
         a, b = v["geohat"]["eval"]["mean"], v["no_geometry"]["eval"]["mean"]
         print(f"\nGeoHAT - no-geometry ablation: {100 * (a - b):+.1f} points")
     print(f"results: {work / 'results.json'}")
