@@ -37,7 +37,13 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 VARIANTS = {
     "geohat": {},
     "no_geometry": {"model.geometry.input": "none"},
+    # The paper's other ablations (run them with --variants).
+    "addition": {"model.fusion": "addition"},
+    "concatenation": {"model.fusion": "concatenation"},
+    "full_attention": {"model.decoder.top_k": None},
+    "single_stream": {"model.decoder.action_representation": "single_stream"},
 }
+DEFAULT_VARIANTS = "geohat,no_geometry"
 
 
 def _train_variant(
@@ -124,7 +130,11 @@ def main() -> None:
     ap.add_argument("--calib-steps", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2, help="Collection / evaluation processes.")
     ap.add_argument("--workdir", type=Path, default=Path("bench_e2e"))
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="Comma-separated subset.")
+    ap.add_argument(
+        "--variants",
+        default=DEFAULT_VARIANTS,
+        help=f"Comma-separated, of {', '.join(VARIANTS)} (default {DEFAULT_VARIANTS}).",
+    )
     ap.add_argument("--videos", type=int, default=2, help="Evaluation videos per variant.")
     ap.add_argument(
         "--set",
