@@ -70,6 +70,11 @@ def _train_variant(
     plan_file = run_dir / "bench_plan.json"
     if plan_file.exists():
         plan = json.loads(plan_file.read_text())
+    elif args.steps:
+        # A fixed step budget: runs compare at equal samples whatever else shares the CPU.
+        plan = {"seconds_per_step": args.minutes * 60 / args.steps, "max_steps": args.steps}
+        run_dir.mkdir(parents=True, exist_ok=True)
+        plan_file.write_text(json.dumps(plan))
     else:
         calib = train(
             store,
@@ -128,6 +133,12 @@ def main() -> None:
     ap.add_argument("--config", default="geohat_cpu_tiny")
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--calib-steps", type=int, default=20)
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="Train exactly this many steps (no calibration; still stopped at 1.2 x --minutes).",
+    )
     ap.add_argument("--workers", type=int, default=2, help="Collection / evaluation processes.")
     ap.add_argument("--workdir", type=Path, default=Path("bench_e2e"))
     ap.add_argument(
