@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -159,12 +160,19 @@ def main() -> None:
         action="store_true",
         help="Keep every checkpoint of the training runs (to evaluate success against time).",
     )
+    ap.add_argument(
+        "--action-noise",
+        default=None,
+        metavar="arm=S,base=S,corr_steps=K,burst_prob=P",
+        help="Collect DART demonstrations (collect --action-noise); a store of the workdir "
+        "collected with other noise is refused.",
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="lightning")
 
-    from geohat_data.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sim.collector import collect, parse_action_noise, rollout_spec_for_task
     from geohat_data.sim.tasks import get_task
     from geohat_data.training import evaluate
 
@@ -173,8 +181,12 @@ def main() -> None:
     task = get_task(args.task)
     store = work / f"{task.name}.zarr"
     t = time.perf_counter()
+    spec = rollout_spec_for_task(task)
+    noise = parse_action_noise(args.action_noise)
+    if noise is not None:
+        spec = dataclasses.replace(spec, action_noise=noise)
     report = collect(
-        rollout_spec_for_task(task),
+        spec,
         store,
         episodes=args.demos,
         workers=args.workers,
@@ -192,6 +204,7 @@ def main() -> None:
         "demos": args.demos,
         "minutes": args.minutes,
         "sets": args.set,
+        "action_noise": args.action_noise,
         "expert_success_rate": expert_rate,
         "variants": {},
     }
@@ -238,8 +251,10 @@ def main() -> None:
     print("-" * 75)
     for name, out in results["variants"].items():
         if "eval" not in out:
-            print(f"{name:<12} | {out['train']['global_step']:>6} | "
-                  f"{out['train_wall_s'] / 60:>9.1f} | (not evaluated)")
+            print(
+                f"{name:<12} | {out['train']['global_step']:>6} | "
+                f"{out['train_wall_s'] / 60:>9.1f} | (not evaluated)"
+            )
             continue
         tr, ev = out["train"], out["eval"]
 
