@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -37,7 +38,13 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 VARIANTS = {
     "geohat": {},
     "no_geometry": {"model.geometry.input": "none"},
+    # The paper's other ablations (run them with --variants).
+    "addition": {"model.fusion": "addition"},
+    "concatenation": {"model.fusion": "concatenation"},
+    "full_attention": {"model.decoder.top_k": None},
+    "single_stream": {"model.decoder.action_representation": "single_stream"},
 }
+DEFAULT_VARIANTS = "geohat,no_geometry"
 
 
 def _train_variant(
@@ -64,6 +71,11 @@ def _train_variant(
     plan_file = run_dir / "bench_plan.json"
     if plan_file.exists():
         plan = json.loads(plan_file.read_text())
+    elif args.steps:
+        # A fixed step budget: runs compare at equal samples whatever else shares the CPU.
+        plan = {"seconds_per_step": args.minutes * 60 / args.steps, "max_steps": args.steps}
+        run_dir.mkdir(parents=True, exist_ok=True)
+        plan_file.write_text(json.dumps(plan))
     else:
         calib = train(
             store,
@@ -92,6 +104,7 @@ def _train_variant(
         run_dir,
         max_steps=plan["max_steps"],
         max_time_s=1.2 * args.minutes * 60,
+        keep_checkpoints=args.keep_checkpoints,
         **common,
     )
     print(f"[{name}] {result.summary()}")
@@ -114,14 +127,26 @@ def main() -> None:
     ap.add_argument("--task", default="builtin_pick_cube")
     ap.add_argument("--demos", type=int, default=200)
     ap.add_argument("--minutes", type=float, default=30.0, help="Training time per variant.")
-    ap.add_argument("--episodes", type=int, default=50, help="Evaluation episodes per run.")
+    ap.add_argument(
+        "--episodes", type=int, default=50, help="Evaluation episodes per run (0: train only)."
+    )
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--config", default="geohat_cpu_tiny")
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--calib-steps", type=int, default=20)
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="Train exactly this many steps (no calibration; still stopped at 1.2 x --minutes).",
+    )
     ap.add_argument("--workers", type=int, default=2, help="Collection / evaluation processes.")
     ap.add_argument("--workdir", type=Path, default=Path("bench_e2e"))
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="Comma-separated subset.")
+    ap.add_argument(
+        "--variants",
+        default=DEFAULT_VARIANTS,
+        help=f"Comma-separated, of {', '.join(VARIANTS)} (default {DEFAULT_VARIANTS}).",
+    )
     ap.add_argument("--videos", type=int, default=2, help="Evaluation videos per variant.")
     ap.add_argument(
         "--set",
@@ -130,12 +155,24 @@ def main() -> None:
         metavar="KEY=VALUE",
         help="Config override for both variants, e.g. training.optimizer.lr=1e-3.",
     )
+    ap.add_argument(
+        "--keep-checkpoints",
+        action="store_true",
+        help="Keep every checkpoint of the training runs (to evaluate success against time).",
+    )
+    ap.add_argument(
+        "--action-noise",
+        default=None,
+        metavar="arm=S,base=S,corr_steps=K,burst_prob=P",
+        help="Collect DART demonstrations (collect --action-noise); a store of the workdir "
+        "collected with other noise is refused.",
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="lightning")
 
-    from geohat_data.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sim.collector import collect, parse_action_noise, rollout_spec_for_task
     from geohat_data.sim.tasks import get_task
     from geohat_data.training import evaluate
 
@@ -144,8 +181,12 @@ def main() -> None:
     task = get_task(args.task)
     store = work / f"{task.name}.zarr"
     t = time.perf_counter()
+    spec = rollout_spec_for_task(task)
+    noise = parse_action_noise(args.action_noise)
+    if noise is not None:
+        spec = dataclasses.replace(spec, action_noise=noise)
     report = collect(
-        rollout_spec_for_task(task),
+        spec,
         store,
         episodes=args.demos,
         workers=args.workers,
@@ -163,11 +204,16 @@ def main() -> None:
         "demos": args.demos,
         "minutes": args.minutes,
         "sets": args.set,
+        "action_noise": args.action_noise,
         "expert_success_rate": expert_rate,
         "variants": {},
     }
     for name in [v for v in args.variants.split(",") if v]:
         out = _train_variant(name, VARIANTS[name], store, args, work)
+        if args.episodes < 1:
+            results["variants"][name] = out
+            (work / "results.json").write_text(json.dumps(results, indent=2, default=str))
+            continue
         t = time.perf_counter()
         ev = evaluate(
             out["checkpoint"],
@@ -204,6 +250,12 @@ def main() -> None:
     )
     print("-" * 75)
     for name, out in results["variants"].items():
+        if "eval" not in out:
+            print(
+                f"{name:<12} | {out['train']['global_step']:>6} | "
+                f"{out['train_wall_s'] / 60:>9.1f} | (not evaluated)"
+            )
+            continue
         tr, ev = out["train"], out["eval"]
 
         def f(x: Any) -> str:
@@ -215,7 +267,7 @@ def main() -> None:
             f"{100 * ev['mean']:>5.1f} ± {100 * ev['std']:>4.1f}"
         )
     v = results["variants"]
-    if "geohat" in v and "no_geometry" in v:
+    if "eval" in v.get("geohat", {}) and "eval" in v.get("no_geometry", {}):
         a, b = v["geohat"]["eval"]["mean"], v["no_geometry"]["eval"]["mean"]
         print(f"\nGeoHAT - no-geometry ablation: {100 * (a - b):+.1f} points")
     print(f"results: {work / 'results.json'}")
