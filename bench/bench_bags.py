@@ -197,7 +197,7 @@ def run_format(fmt: str, args: argparse.Namespace, data: Path, tmp: Path) -> dic
     def end_to_end() -> None:
         out = tmp / f"e2e_{fmt.replace(':', '_')}.zarr"
         shutil.rmtree(out, ignore_errors=True)
-        rep = convert_bags(folder, out, workers=1, progress=False)
+        rep = convert_bags([r.path for r in recs], out, workers=1, progress=False)
         assert rep.failed == 0 and rep.steps == steps, rep.summary()
 
     end_to_end()  # once untimed: first-use costs (zarr's event loop, codecs) stay out
