@@ -276,9 +276,10 @@ class GeoHATPolicy(nn.Module):
             for cam in self.camera_names:
                 pointmap = self._view(obs, "pointmap", cam, 4).to(semantic.device)
                 valid = self._view(obs, "pointmap_valid", cam, 3).to(semantic.device)
-                if tuple(pointmap.shape[:3]) != (B, *images.shape[2:]) or tuple(
-                    valid.shape
-                ) != (B, *images.shape[2:]):
+                if tuple(pointmap.shape[:3]) != (B, *images.shape[2:]) or tuple(valid.shape) != (
+                    B,
+                    *images.shape[2:],
+                ):
                     raise ValueError(
                         f"pointmap {tuple(pointmap.shape)} / pointmap_valid {tuple(valid.shape)} "
                         f"of camera '{cam}' do not match rgb {(B, *images.shape[1:])} (expected "
