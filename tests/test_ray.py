@@ -69,20 +69,24 @@ def _by_seed(path: Path) -> dict[int, object]:
     }
 
 
+def _assert_episode_equal(ep, ref, what: str) -> None:
+    """Actions, state, and each camera's RGB and PointMaps identical."""
+    np.testing.assert_array_equal(ep.action, ref.action, err_msg=what)
+    np.testing.assert_array_equal(ep.state, ref.state, err_msg=what)
+    for cam in ref.cameras:
+        np.testing.assert_array_equal(
+            ep.cameras[cam].rgb, ref.cameras[cam].rgb, err_msg=f"{what} {cam}"
+        )
+        np.testing.assert_array_equal(
+            ep.cameras[cam].pointmap, ref.cameras[cam].pointmap, err_msg=f"{what} {cam}"
+        )
+
+
 def _assert_same_episodes(got_path: Path, want_path: Path) -> None:
     got, want = _by_seed(got_path), _by_seed(want_path)
     assert set(got) <= set(want), (sorted(got), sorted(want))
     for seed, ep in got.items():
-        ref = want[seed]
-        np.testing.assert_array_equal(ep.action, ref.action, err_msg=f"seed {seed}")
-        np.testing.assert_array_equal(ep.state, ref.state, err_msg=f"seed {seed}")
-        for cam in ref.cameras:
-            np.testing.assert_array_equal(
-                ep.cameras[cam].rgb, ref.cameras[cam].rgb, err_msg=f"seed {seed} {cam}"
-            )
-            np.testing.assert_array_equal(
-                ep.cameras[cam].pointmap, ref.cameras[cam].pointmap, err_msg=f"seed {seed} {cam}"
-            )
+        _assert_episode_equal(ep, want[seed], f"seed {seed}")
 
 
 def test_collect_on_ray_equals_the_local_run(
@@ -159,12 +163,7 @@ def _assert_same_stores(got: Path, want: Path) -> None:
     a, b = open_store(got), open_store(want)
     assert a.num_episodes == b.num_episodes > 0
     for i in range(b.num_episodes):
-        ea, eb = a.load_episode(i), b.load_episode(i)
-        np.testing.assert_array_equal(ea.action, eb.action, err_msg=f"episode {i}")
-        np.testing.assert_array_equal(ea.state, eb.state, err_msg=f"episode {i}")
-        for cam in eb.cameras:
-            np.testing.assert_array_equal(ea.cameras[cam].rgb, eb.cameras[cam].rgb)
-            np.testing.assert_array_equal(ea.cameras[cam].pointmap, eb.cameras[cam].pointmap)
+        _assert_episode_equal(a.load_episode(i), b.load_episode(i), f"episode {i}")
         assert a.episode_meta(i) == b.episode_meta(i)
 
 
