@@ -28,9 +28,9 @@ VARIANTS = [
     ("diffusion_policy", "diffusion_policy", "dp.zarr", {}),
     ("robomimic", "robomimic", "rm.hdf5", {}),
     ("robomimic next_obs copied", "robomimic", "rm_copy.hdf5", {"next_obs": "copy"}),
-    ("lerobot (AV1, depth FFV1)", "lerobot", "lr_av1", {}),
+    ("lerobot (h264 4:4:4, FFV1)", "lerobot", "lr_h264", {}),
     ("lerobot depth HEVC lossless", "lerobot", "lr_hevc", {"depth_codec": "hevc"}),
-    ("lerobot h264 4:4:4", "lerobot", "lr_h264", {"video_codec": "h264"}),
+    ("lerobot AV1 4:2:0 crf 30", "lerobot", "lr_av1", {"video_codec": "av1"}),
     ("lerobot --pointmaps", "lerobot", "lr_pm", {"pointmaps": True}),
 ]
 
@@ -82,6 +82,17 @@ def main() -> None:
                 f"{report.cpu_seconds:6.2f} {report.bytes / steps / 1024:9.1f} "
                 f"{report.bytes / store_bytes:12.2f}"
             )
+        # The way back: import the default LeRobot export into a new store.
+        if (work / "lr_h264").is_dir():
+            from geohat_data.sources.lerobot import import_lerobot
+
+            back = import_lerobot(work / "lr_h264", work / "back.zarr", progress=False)
+            print(
+                f"{'import lerobot (h264)':<27} {steps / back.seconds:8.0f} {back.seconds:7.2f} "
+                f"{back.cpu_seconds:6.2f} {dir_bytes(work / 'back.zarr') / steps / 1024:9.1f} "
+                f"{dir_bytes(work / 'back.zarr') / store_bytes:12.2f}"
+            )
+        print(f"load average {os.getloadavg()[0]:.1f}")
     finally:
         if args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -708,10 +708,11 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
 )
 @click.option(
     "--video-codec",
-    type=click.Choice(["av1", "h264"]),
-    default="av1",
+    type=click.Choice(["h264", "av1"]),
+    default="h264",
     show_default=True,
-    help="lerobot: codec of the RGB videos.",
+    help="lerobot: codec of the RGB videos. h264 4:4:4 crf 10 keeps >= 40 dB PSNR on rendered "
+    "frames; av1 (LeRobot's default, 4:2:0 crf 30: ~35 dB) plays in LeRobot's web viewer.",
 )
 @click.option(
     "--depth-codec",
@@ -761,6 +762,65 @@ def export_cmd(
             ),
         )
     except (ExportError, StoreError, KeyError, IndexError) as exc:
+        _fail(str(exc))
+    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+@main.command("import")
+@click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option(
+    "--format",
+    "fmt",
+    required=True,
+    type=click.Choice(["lerobot"]),
+    help="Source format: lerobot (a local dataset v3.0; needs the [export] extra).",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Dataset to write (created, or appended to: rerunning resumes).",
+)
+@click.option(
+    "--map",
+    "map_path",
+    default=None,
+    help="Import map (YAML, schema lerobot_map): embodiment, cameras, state / action features, "
+    "renames, intrinsics (default: pipelines/convert/lerobot.yaml, for datasets this project "
+    "exported).",
+)
+@click.option("--episodes", default=None, help="LeRobot episodes to import, e.g. 0,2-5.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+def import_cmd(
+    path: Path,
+    fmt: str,
+    out: Path,
+    map_path: str | None,
+    episodes: str | None,
+    no_progress: bool,
+    as_json: bool,
+) -> None:
+    """Import the dataset at PATH into the store OUT: RGB decoded from its videos, depth maps
+    back-projected to PointMaps through the intrinsics, state and action mapped by name onto an
+    embodiment, tasks and (for datasets this project exported) episode metadata kept. Prints
+    which feature became what, and every feature or dimension it left out."""
+    from geohat_data.config import ConfigError
+    from geohat_data.sources.lerobot import LeRobotImportError, import_lerobot
+    from geohat_data.store.lock import StoreLockedError
+    from geohat_data.store.reader import StoreError
+
+    try:
+        report = import_lerobot(
+            path,
+            out,
+            map_path=map_path,
+            episodes=episodes,
+            progress=not no_progress and not as_json,
+        )
+    except (LeRobotImportError, ConfigError, StoreError, StoreLockedError, ValueError) as exc:
         _fail(str(exc))
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 

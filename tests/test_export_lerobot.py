@@ -170,9 +170,9 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     ("episodes", "cameras", "options"),
     [
         (None, None, {}),
-        ([4, 1, 2, 0], ["wrist"], {"pointmaps": True, "video_codec": "h264"}),
+        ([4, 1, 2, 0], ["wrist"], {"pointmaps": True, "video_codec": "av1"}),
     ],
-    ids=["default", "pointmaps-h264-subset"],
+    ids=["default", "pointmaps-av1-subset"],
 )
 def test_lerobot_export_reads_back(store: Path, tmp_path: Path, episodes, cameras, options):
     out = tmp_path / "lr"
@@ -227,12 +227,12 @@ def test_lerobot_export_reads_back(store: Path, tmp_path: Path, episodes, camera
                 pv = np.asarray(rows.column(f"observation.pointmap_valid.{cam}").to_pylist())
                 np.testing.assert_array_equal(pv, fr.pointmap_valid)
     # RGB quality on these synthetic frames (saturated colour blocks): AV1 4:2:0 at LeRobot's
-    # crf 30 is capped by chroma subsampling (~34-37 dB); h264 4:4:4 clears 40 dB.
-    floor = 40.0 if options.get("video_codec") == "h264" else 33.0
+    # crf 30 is capped by chroma subsampling (~34-37 dB); the default h264 4:4:4 clears 40 dB.
+    floor = 33.0 if options.get("video_codec") == "av1" else 40.0
     assert min(psnrs) >= floor, psnrs
     assert report.steps == info["total_frames"]
     assert any(w == "intrinsics" for w, _ in report.left_out)
-    print(f"RGB PSNR {options.get('video_codec', 'av1')}: min {min(psnrs):.1f} dB")
+    print(f"RGB PSNR {options.get('video_codec', 'h264')}: min {min(psnrs):.1f} dB")
 
 
 def test_lerobot_rolls_data_and_video_files(store: Path, tmp_path: Path, monkeypatch) -> None:

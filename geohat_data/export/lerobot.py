@@ -12,8 +12,8 @@
     data/chunk-*/file-*.parquet                one row per frame, many episodes a file
     videos/<key>/chunk-*/file-*.mp4            many episodes a file
 
-Features (LeRobot's names): `observation.images.<cam>` RGB video (AV1 `libsvtav1`, yuv420p,
-g 2, crf 30, LeRobot's defaults; h264 with options video_codec="h264");
+Features (LeRobot's names): `observation.images.<cam>` RGB video (h264 yuv444p crf 10, g 2:
+>= 40 dB PSNR on rendered frames; LeRobot's AV1 yuv420p crf 30 with options video_codec="av1");
 `observation.images.<cam>_depth` LeRobot's depth-map video: the PointMap's z in metres,
 12-bit log-quantized (depth_min 0.01 m, depth_max 10 m, shift 3.5), `gray12le`, lossless (FFV1;
 HEVC `lossless=1` with options depth_codec="hevc"; every file decoded again and checked),
@@ -30,7 +30,6 @@ ranges; `meta/geohat_export.json` maps each LeRobot episode_index to the store's
 from __future__ import annotations
 
 import json
-import math
 import os
 import zlib
 from fractions import Fraction
@@ -47,26 +46,40 @@ from geohat_data.export.common import (
     dir_bytes,
     register_format,
 )
+from geohat_data.lerobot_v3 import (
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    DATA_FILES_SIZE_IN_MB,
+    DATA_PATH,
+    DEPTH_MAX,
+    DEPTH_MIN,
+    DEPTH_QMAX,
+    DEPTH_SHIFT,
+    EPISODES_PATH,
+    GEOHAT_EXPORT_PATH,
+    INTRINSICS_NAMES,
+    VIDEO_FILES_SIZE_IN_MB,
+    VIDEO_PATH,
+    depth_error_bound,
+    dequantize_depth,
+    quantize_depth,
+)
 from geohat_data.store.stats import _hist_quantiles
 
 NAME = "lerobot"
-CODEBASE_VERSION = "v3.0"
-CHUNKS_SIZE = 1000
-DATA_FILES_SIZE_IN_MB = 100
-VIDEO_FILES_SIZE_IN_MB = 200
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-# LeRobot's depth-map encoding (lerobot.configs.video: DEFAULT_DEPTH_*, DEPTH_QMAX).
-DEPTH_MIN, DEPTH_MAX, DEPTH_SHIFT, DEPTH_QMAX = 0.01, 10.0, 3.5, 4095
-# RGB: (encoder, codec name, pixel format, options). av1 is LeRobot's default; SVT-AV1 encodes
-# 4:2:0 only, and 4:2:0 caps the PSNR of saturated synthetic colours near 36 dB whatever the crf
-# (the RGB -> yuv420p -> RGB conversion alone: 36-37 dB; yuv444p: 53 dB). h264 here is 4:4:4
-# (High 4:4:4): >= 47 dB on the same frames at about the same size (measured in this project).
+# RGB: (encoder, codec name, pixel format, options). The default is h264 High 4:4:4 at crf 10:
+# on frames rendered by the built-in scenes (128x128, bench/bench_video_quality.py) it gives
+# PSNR >= 41.9 dB (median 47.0) on the head camera and >= 46.8 dB on the wrist, at about half the
+# store's own RGB bytes. AV1 (LeRobot's default, `libsvtav1`: the only AV1 encoder PyAV 18.1
+# bundles) encodes 4:2:0 only, and 4:2:0 caps those frames near 37 dB (head) whatever the crf
+# (crf 30: median 35.0 dB, min 30.7; crf 5: median 37.3); it stays one flag away for datasets
+# meant for LeRobot's hub viewer (browsers do not play 4:4:4 h264; ffmpeg-based decoders,
+# LeRobot's own included, read both).
+DEFAULT_VIDEO_CODEC = "h264"
 RGB_CODECS = {
+    "h264": ("libx264", "h264", "yuv444p", {"g": "2", "crf": "10"}),
     "av1": ("libsvtav1", "av1", "yuv420p", {"g": "2", "crf": "30", "preset": "12"}),
-    "h264": ("libx264", "h264", "yuv444p", {"g": "2", "crf": "23"}),
 }
 # Depth: 12-bit codes, gray12le, lossless. x265's `lossless=1` (PyAV 18.1's bundled x265) was
 # measured here not to be lossless: a few to a few hundred pixels a frame changed on random
@@ -84,7 +97,6 @@ DEPTH_CODECS = {
         {"preset": "ultrafast", "x265-params": "lossless=1:log-level=error"},
     ),
 }
-INTRINSICS_NAMES = [f"k{r}{c}" for r in range(3) for c in range(3)]
 
 
 def _require() -> tuple[Any, Any, Any]:
@@ -97,32 +109,6 @@ def _require() -> tuple[Any, Any, Any]:
             f"the lerobot export needs pyarrow and av (pip install 'geohat-data[export]'): {exc}"
         ) from None
     return av, pa, pq
-
-
-# ----------------------------------------------------------------------------- depth codes
-def quantize_depth(depth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Metres -> LeRobot's 12-bit log codes (uint16); 0 where invalid, >= 1 where valid."""
-    log_min = math.log(DEPTH_MIN + DEPTH_SHIFT)
-    log_max = math.log(DEPTH_MAX + DEPTH_SHIFT)
-    d = np.where(valid, depth_m, DEPTH_MIN).astype(np.float64)
-    norm = (np.log(d + DEPTH_SHIFT) - log_min) / (log_max - log_min)
-    q = np.rint(norm * DEPTH_QMAX).clip(1, DEPTH_QMAX).astype(np.uint16)
-    q[~valid] = 0
-    return q
-
-
-def dequantize_depth(codes: np.ndarray) -> np.ndarray:
-    """LeRobot's inverse (metres, float32); code 0 gives depth_min as in LeRobot's reader."""
-    log_min = math.log(DEPTH_MIN + DEPTH_SHIFT)
-    log_max = math.log(DEPTH_MAX + DEPTH_SHIFT)
-    d = np.exp(codes.astype(np.float64) * (log_max - log_min) / DEPTH_QMAX + log_min) - DEPTH_SHIFT
-    return np.clip(d, DEPTH_MIN, DEPTH_MAX).astype(np.float32)
-
-
-def depth_error_bound(depth_m: np.ndarray | float) -> np.ndarray | float:
-    """Largest |decoded - true| of a valid depth: half a quantization step at that depth."""
-    step = (math.log(DEPTH_MAX + DEPTH_SHIFT) - math.log(DEPTH_MIN + DEPTH_SHIFT)) / DEPTH_QMAX
-    return (np.asarray(depth_m) + DEPTH_SHIFT) * (math.exp(step / 2) - 1) + 1e-6
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -411,7 +397,7 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
     av, pa, pq = _require()
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its configuration otherwise
     av.logging.set_level(av.logging.ERROR)
-    codec_name = plan.options.get("video_codec", "av1")
+    codec_name = plan.options.get("video_codec", DEFAULT_VIDEO_CODEC)
     if codec_name not in RGB_CODECS:
         raise ExportError(f"lerobot: video_codec must be one of {sorted(RGB_CODECS)}")
     depth_codec = plan.options.get("depth_codec", "ffv1")
@@ -685,7 +671,7 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
         "observation.intrinsics.<cam>: K row-major (k00 .. k22), pixels, per frame"
     )
     extra["episode_meta"] = episode_meta
-    (meta / "geohat_export.json").write_text(json.dumps(extra, indent=2))
+    (where / GEOHAT_EXPORT_PATH).write_text(json.dumps(extra, indent=2))
 
     # Report.
     for key, ft in features.items():
