@@ -437,8 +437,10 @@ class EpisodeWriter:
             accs[cam] = acc
         return accs
 
-    def append(self, episode: Episode) -> int:
-        """Write one whole episode and commit it; returns its index."""
+    def append(self, episode: Episode, extra: dict[str, np.ndarray] | None = None) -> int:
+        """Write one whole episode and commit it; returns its index. `extra`: rows of further
+        arrays the store holds under `data/` (keyed like `<camera>/<name>`) that the Episode
+        record does not carry, e.g. when an edit copies a store array by array."""
         accs = self._check(episode)
         start, length = self.num_steps, episode.length
         stop = start + length
@@ -451,6 +453,12 @@ class EpisodeWriter:
             columns[f"{cam}/pointmap"] = frames.pointmap.astype(np.float32, copy=False)
             columns[f"{cam}/pointmap_valid"] = frames.pointmap_valid
             columns[f"{cam}/intrinsic_cv"] = frames.per_step_intrinsics()
+        for key, rows in (extra or {}).items():
+            if key not in self._data:
+                raise ValueError(f"{self.path}: the store has no array data/{key}")
+            if rows.shape[0] != length:
+                raise ValueError(f"data/{key} has {rows.shape[0]} rows, the episode {length}")
+            columns.setdefault(key, rows)
         # 1. data
         missing = [key for key in self._data if key not in columns]
         if missing:
