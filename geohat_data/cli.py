@@ -33,17 +33,32 @@ def main() -> None:
 @main.command()
 @click.argument("path", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
-def info(path: Path, as_json: bool) -> None:
+@click.option(
+    "--episodes",
+    "list_episodes",
+    is_flag=True,
+    help="List the episodes instead: index, length, success step, seed, source (file), label.",
+)
+def info(path: Path, as_json: bool, list_episodes: bool) -> None:
     """Summarize the dataset at PATH: episodes, steps, arrays (shape, dtype, chunks, size on
-    disk), bytes per step, episode lengths and success steps."""
-    from geohat_data.store.info import format_info, store_info
+    disk), bytes per step, episode lengths and success steps; `--episodes` lists the episodes
+    (to pick what to edit or view)."""
+    from geohat_data.store.info import (
+        episode_table,
+        format_episode_table,
+        format_info,
+        store_info,
+    )
     from geohat_data.store.reader import StoreError
 
     try:
-        data = store_info(path)
+        data: Any = episode_table(path) if list_episodes else store_info(path)
     except StoreError as exc:
         _fail(str(exc))
-    click.echo(json.dumps(data, indent=2) if as_json else format_info(data))
+    if as_json:
+        click.echo(json.dumps(data, indent=2))
+    else:
+        click.echo(format_episode_table(data) if list_episodes else format_info(data))
 
 
 @main.command()
@@ -671,6 +686,155 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     except (MergeError, StoreError, StoreLockedError) as exc:
         _fail(str(exc))
     click.echo(report.summary())
+
+
+# --------------------------------------------------------------------------- edit
+@main.group()
+def edit() -> None:
+    """Edit a dataset without ever losing data: each operation checks all its arguments against
+    the store first, writes a new store (-o OUT, built beside it and renamed at the end) or
+    replaces the store (--in-place: built beside it, validated, then swapped atomically),
+    recomputes statistics and records itself in the store's `history` attribute. An interrupted
+    edit leaves the source untouched; rerun the same command to resume or finish it. `merge`
+    combines stores."""
+
+
+def _edit_options(in_place: bool = True) -> Any:
+    def wrap(fn: Any) -> Any:
+        options = [
+            click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path)),
+            click.option(
+                "-o",
+                "--out",
+                "out",
+                type=click.Path(path_type=Path),
+                default=None,
+                required=not in_place,
+                help="The new store (must not exist).",
+            ),
+        ]
+        if in_place:
+            options += [
+                click.option("--in-place", is_flag=True, help="Replace STORE (instead of -o OUT)."),
+                click.option(
+                    "--repeat",
+                    is_flag=True,
+                    help="--in-place: apply it even if STORE's last edit is this same one.",
+                ),
+            ]
+        options += [
+            click.option("--no-progress", is_flag=True, help="No progress bar."),
+            click.option("--json", "as_json", is_flag=True, help="Print the report as JSON."),
+        ]
+        for option in reversed(options):
+            fn = option(fn)
+        return fn
+
+    return wrap
+
+
+def _run_edit(as_json: bool, fn: Any, *args: Any, **kwargs: Any) -> None:
+    from geohat_data.store.lock import StoreLockedError
+    from geohat_data.store.reader import StoreError
+
+    try:
+        report = fn(*args, progress=not kwargs.pop("no_progress") and not as_json, **kwargs)
+    except (ValueError, StoreError, StoreLockedError) as exc:
+        _fail(str(exc))
+    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+_EPISODES_HELP = "Episodes, e.g. 3,7-9 (indices from `geohat-data info STORE --episodes`)."
+_WHERE_HELP = (
+    "A filter over episode metadata: comparisons, and / or / not, in, is None, e.g. "
+    "'length < 150 and success_step is not None' or 'seed in [3, 5]'."
+)
+
+
+@edit.command("delete")
+@_edit_options()
+@click.option("--episodes", default=None, help=_EPISODES_HELP)
+@click.option("--where", default=None, help=_WHERE_HELP)
+def edit_delete(store: Path, episodes: str | None, where: str | None, **kw: Any) -> None:
+    """STORE without the episodes --episodes or --where selects."""
+    from geohat_data.store.edit import delete_episodes
+
+    _run_edit(kw.pop("as_json"), delete_episodes, store, episodes=episodes, where=where, **kw)
+
+
+@edit.command("keep")
+@_edit_options()
+@click.option("--where", default=None, help=_WHERE_HELP)
+@click.option("--episodes", default=None, help=_EPISODES_HELP)
+def edit_keep(store: Path, where: str | None, episodes: str | None, **kw: Any) -> None:
+    """STORE with only the episodes --where (or --episodes) selects, in store order."""
+    from geohat_data.store.edit import keep_episodes
+
+    _run_edit(kw.pop("as_json"), keep_episodes, store, where=where, episodes=episodes, **kw)
+
+
+@edit.command("split")
+@_edit_options(in_place=False)
+@click.option("--val-out", type=click.Path(path_type=Path), required=True, help="The val store.")
+@click.option(
+    "--val-fraction",
+    type=float,
+    default=None,
+    help="Val share, split as GeoHATDataset splits STORE (with --split-seed).",
+)
+@click.option("--split-seed", type=int, default=0, show_default=True)
+@click.option("--episodes", default=None, help="The val episodes instead, e.g. 3,7-9.")
+def edit_split(
+    store: Path,
+    val_out: Path,
+    val_fraction: float | None,
+    split_seed: int,
+    episodes: str | None,
+    **kw: Any,
+) -> None:
+    """Split STORE into two stores: -o OUT (train) and --val-out (val)."""
+    from geohat_data.store.edit import split_store
+
+    out = kw.pop("out")
+    _run_edit(
+        kw.pop("as_json"),
+        split_store,
+        store,
+        out,
+        val_out,
+        val_fraction=val_fraction,
+        split_seed=split_seed,
+        episodes=episodes,
+        **kw,
+    )
+
+
+@edit.command("trim")
+@_edit_options()
+@click.option("--episodes", required=True, help=_EPISODES_HELP)
+@click.option("--start", type=int, default=None, help="First step kept (default 0).")
+@click.option("--end", type=int, default=None, help="Step after the last kept (default: length).")
+def edit_trim(store: Path, episodes: str, start: int | None, end: int | None, **kw: Any) -> None:
+    """Keep steps START <= t < END of the given episodes (the others whole); the success step
+    shifts with them (none when cut off) and meta 'trimmed' records the original range."""
+    from geohat_data.store.edit import trim_episodes
+
+    _run_edit(
+        kw.pop("as_json"), trim_episodes, store, episodes=episodes, start=start, end=end, **kw
+    )
+
+
+@edit.command("rename-task")
+@_edit_options()
+@click.option("--task", required=True, help="The new task name.")
+def edit_rename_task(store: Path, task: str, **kw: Any) -> None:
+    """Set STORE's task attribute (and each episode's task that had the old name) to TASK."""
+    from geohat_data.store.edit import rename_task
+
+    _run_edit(kw.pop("as_json"), rename_task, store, task, **kw)
+
+
+edit.add_command(merge, "merge")
 
 
 @main.command("export")

@@ -124,3 +124,52 @@ def format_info(info: dict[str, Any]) -> str:
             "  note: an uncommitted tail from an interrupted writer is present (trimmed on next write)"
         )
     return "\n".join(lines)
+
+
+def episode_table(path: str | Path) -> list[dict[str, Any]]:
+    """One row per committed episode (`info --episodes`): what a user picks edits or views by."""
+    store = DatasetStore(path)
+    rows = []
+    for i, (meta, length) in enumerate(
+        zip(store.all_episode_meta(), store.episode_lengths.tolist(), strict=True)
+    ):
+        source_file = meta.get("source_file")
+        rows.append(
+            {
+                "index": i,
+                "length": int(length),
+                "success_step": meta.get("success_step"),
+                "seed": meta.get("seed"),
+                "source": Path(source_file).name if source_file else meta.get("source"),
+                "trajectory": meta.get("trajectory"),
+                "label": meta.get("label", meta.get("mshab_label")),
+                "trimmed": meta.get("trimmed") is not None,
+            }
+        )
+    return rows
+
+
+def format_episode_table(rows: list[dict[str, Any]]) -> str:
+    """The rows of `episode_table` as aligned text columns ('-' for a missing value)."""
+
+    def cell(row: dict[str, Any], key: str) -> str:
+        value = row[key]
+        if key == "source" and row["trajectory"] is not None:
+            value = f"{value}:{row['trajectory']}"
+        if key == "length" and row["trimmed"]:
+            value = f"{value}*"
+        return "-" if value is None else str(value)
+
+    columns = (("index", ">"), ("length", ">"), ("success_step", ">"), ("seed", ">"))
+    columns += (("source", "<"), ("label", "<"))
+    cells = [[cell(r, key) for key, _ in columns] for r in rows]
+    heads = [key.replace("_", " ") for key, _ in columns]
+    widths = [max([len(h)] + [len(c[j]) for c in cells]) for j, h in enumerate(heads)]
+    lines = ["  ".join(f"{h:{a}{w}}" for h, (_, a), w in zip(heads, columns, widths, strict=True))]
+    for c in cells:
+        lines.append(
+            "  ".join(f"{v:{a}{w}}" for v, (_, a), w in zip(c, columns, widths, strict=True))
+        )
+    if any(r["trimmed"] for r in rows):
+        lines.append("* trimmed (meta 'trimmed' gives the range of the original recording)")
+    return "\n".join(line.rstrip() for line in lines)
