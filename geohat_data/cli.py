@@ -702,7 +702,9 @@ def edit() -> None:
 def _edit_options(in_place: bool = True) -> Any:
     def wrap(fn: Any) -> Any:
         options = [
-            click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path)),
+            # Not exists=True: an in-place edit killed mid-swap leaves no STORE; rerunning it
+            # finishes the swap.
+            click.argument("store", type=click.Path(file_okay=False, path_type=Path)),
             click.option(
                 "-o",
                 "--out",

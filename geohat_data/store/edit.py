@@ -506,7 +506,9 @@ def _recover_in_place(path: Path) -> list[str]:
     if old.exists():
         _remove(old)
         done.append(f"{path}: removed the old store an interrupted edit left at {old.name}")
-    if tmp.exists() and store_exists(path) and store_exists(tmp):
+    if not tmp.exists():
+        _remove_tmp(tmp)  # the lock file of a finished swap's temporary store
+    elif store_exists(path) and store_exists(tmp):
         # After an exchange, tmp holds the old store: its history is the new one's less one.
         try:
             new_history = open_store(path).attrs.get("history") or []
@@ -521,6 +523,8 @@ def _recover_in_place(path: Path) -> list[str]:
 
 def _run(
     source: str | Path,
+    op: str,
+    request: dict[str, Any],
     planner: Callable[[DatasetStore, Path], Plan],
     out: str | Path | None,
     in_place: bool,
@@ -539,6 +543,16 @@ def _run(
             locks.append(StoreLock(source).acquire())
             recovered = _recover_in_place(source)
         src = open_store(source)
+        # The same command again (e.g. after a kill during the clean-up of a swap) finds its
+        # own entry last in the history: never applied twice unless asked.
+        request = json.loads(json.dumps(request, default=str))
+        last = (src.attrs.get("history") or [None])[-1] or {}
+        same = last.get("op") == op and last.get("request") == request
+        if in_place and not repeat and last.get("in_place") and same:
+            report = EditReport(op, str(src.path), True, src.num_episodes, src.num_steps)
+            report.args, report.recovered = last.get("args", {}), recovered
+            report.already_applied = True
+            return report
         if src.num_episodes == 0:
             raise EditError(f"{source}: the store has no committed episodes")
         plan = planner(src, source if in_place else Path(out))  # type: ignore[arg-type]
@@ -547,16 +561,6 @@ def _run(
             plan.op, str(src.path), in_place, src.num_episodes, src.num_steps, plan.args
         )
         report.recovered, report.notes = recovered, plan.notes
-        last = (src.attrs.get("history") or [None])[-1] or {}
-        if (
-            in_place
-            and not repeat
-            and last.get("in_place")
-            and last.get("op") == plan.op
-            and last.get("args") == plan.args
-        ):
-            report.already_applied = True
-            return report
         digest = _source_digest(src)
         resolved = {src.path.absolute()}
         for o in plan.outputs:
@@ -569,6 +573,7 @@ def _run(
             entry = {
                 "op": plan.op,
                 "args": plan.args,
+                "request": request,
                 "source": str(src.path.absolute()),
                 "source_digest": digest,
                 "source_episodes": [it.index for it in o.items],
@@ -597,6 +602,7 @@ def _run(
             report.outputs.append(rep)
             if not in_place and o.path.exists():
                 rep.already_done = True  # finished by an earlier run of this very command
+                _remove_tmp(_sibling(o.path, NEW))  # what it may have left: its lock
                 continue
             tmp, rep.resumed_episodes = _build(src, plan, o, entry, progress)
             if in_place:
@@ -624,9 +630,12 @@ def delete_episodes(
 ) -> EditReport:
     """A copy of `store` without the episodes `episodes` ('3,7-9' or indices) or `where`
     (an expression, `geohat_data.store.where`) selects, written to `out` or in place."""
-    return _run(
-        store, lambda s, o: _plan_delete(s, o, episodes, where), out, in_place, repeat, progress
-    )
+    request = {"episodes": episodes, "where": where}
+
+    def planner(src: DatasetStore, o: Path) -> Plan:
+        return _plan_delete(src, o, episodes, where)
+
+    return _run(store, "delete", request, planner, out, in_place, repeat, progress)
 
 
 def keep_episodes(
@@ -640,9 +649,12 @@ def keep_episodes(
     progress: bool = True,
 ) -> EditReport:
     """A copy of `store` with only the episodes `where` (or `episodes`) selects, in order."""
-    return _run(
-        store, lambda s, o: _plan_keep(s, o, episodes, where), out, in_place, repeat, progress
-    )
+    request = {"episodes": episodes, "where": where}
+
+    def planner(src: DatasetStore, o: Path) -> Plan:
+        return _plan_keep(src, o, episodes, where)
+
+    return _run(store, "keep", request, planner, out, in_place, repeat, progress)
 
 
 def split_store(
@@ -661,7 +673,8 @@ def split_store(
     def planner(src: DatasetStore, o: Path) -> Plan:
         return _plan_split(src, o, Path(val_out), val_fraction, split_seed, episodes)
 
-    return _run(store, planner, out, False, False, progress)
+    request = {"val_fraction": val_fraction, "split_seed": split_seed, "episodes": episodes}
+    return _run(store, "split", request, planner, out, False, False, progress)
 
 
 def trim_episodes(
@@ -678,9 +691,12 @@ def trim_episodes(
     """Keep steps [start, end) of the episodes `episodes` (the others whole): each trimmed
     episode's success step shifts by -start (None when cut off) and `trimmed` records the
     range relative to the original recording."""
-    return _run(
-        store, lambda s, o: _plan_trim(s, o, episodes, start, end), out, in_place, repeat, progress
-    )
+    request = {"episodes": episodes, "start": start, "end": end}
+
+    def planner(src: DatasetStore, o: Path) -> Plan:
+        return _plan_trim(src, o, episodes, start, end)
+
+    return _run(store, "trim", request, planner, out, in_place, repeat, progress)
 
 
 def rename_task(
@@ -694,4 +710,8 @@ def rename_task(
 ) -> EditReport:
     """The store with its `task` attribute (and each episode's `task` that equalled the old
     name) set to `task`."""
-    return _run(store, lambda s, o: _plan_rename(s, o, task), out, in_place, repeat, progress)
+
+    def planner(src: DatasetStore, o: Path) -> Plan:
+        return _plan_rename(src, o, task)
+
+    return _run(store, "rename-task", {"task": task}, planner, out, in_place, repeat, progress)
