@@ -447,8 +447,26 @@ def _assert_same_store(got: Path, want: Path) -> None:
     assert report.ok and report.notes == [], (report.errors, report.notes)
 
 
+@pytest.fixture(scope="module")
+def delete_reference(source: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`delete --episodes 1` of the source, uninterrupted."""
+    out = tmp_path_factory.mktemp("ref") / "d.zarr"
+    delete_episodes(source, episodes="1", out=out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trim_reference(source: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`trim --episodes 3 --start 2 --in-place` of a copy of the source, uninterrupted."""
+    ref = _copy(source, tmp_path_factory.mktemp("ref"))
+    trim_episodes(ref, episodes="3", start=2, in_place=True, progress=False)
+    return ref
+
+
 @pytest.mark.parametrize("step", ["append:committed@2", "edit:built", "edit:published"])
-def test_kill_while_writing_a_new_store(source: Path, tmp_path: Path, step: str) -> None:
+def test_kill_while_writing_a_new_store(
+    source: Path, delete_reference: Path, tmp_path: Path, step: str
+) -> None:
     """The source stays untouched; OUT is absent until the rename (then complete); the same
     command resumes the build (no episode copied twice) or, once published, has nothing to do."""
     path = _copy(source, tmp_path / "in")
@@ -464,9 +482,7 @@ def test_kill_while_writing_a_new_store(source: Path, tmp_path: Path, step: str)
     resumed = {"append:committed@2": 2, "edit:built": 4, "edit:published": 0}[step]
     assert report.outputs[0].resumed_episodes == resumed
     assert report.outputs[0].already_done == (step == "edit:published")
-    reference = delete_episodes(source, episodes="1", out=tmp_path / "ref.zarr", progress=False)
-    assert reference.outputs[0].episodes == 4
-    _assert_same_store(out, tmp_path / "ref.zarr")
+    _assert_same_store(out, delete_reference)
     assert _snapshot(path) == before and _leftovers(tmp_path) == []
 
 
@@ -481,7 +497,12 @@ IN_PLACE_KILLS = [
 
 @pytest.mark.parametrize(("step", "no_exchange"), IN_PLACE_KILLS)
 def test_kill_during_an_in_place_edit(
-    source: Path, tmp_path: Path, step: str, no_exchange: bool
+    source: Path,
+    trim_reference: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    step: str,
+    no_exchange: bool,
 ) -> None:
     """Before the swap the store is untouched; after it, complete and new; between the two
     renames of the fallback swap it is absent for that moment, with both stores beside it. The
@@ -497,14 +518,12 @@ def test_kill_during_an_in_place_edit(
         assert validate_store(path).ok and open_store(path).num_steps == sum(LENGTHS) - 2
     else:
         assert _snapshot(path) == before
-    rerun = _edit_cli(args, no_exchange=no_exchange)
-    out, err = rerun.communicate(timeout=120)
-    assert rerun.returncode == 0, err
-    if step.startswith("edit:") and step != "edit:built":
-        assert "recovered:" in out and "nothing to do" in out, out
-    ref = _copy(source, tmp_path / "ref")
-    trim_episodes(ref, episodes="3", start=2, in_place=True, progress=False)
-    _assert_same_store(path, ref)
+    if no_exchange:
+        monkeypatch.setenv(NO_EXCHANGE_ENV, "1")
+    rerun = trim_episodes(path, episodes="3", start=2, in_place=True, progress=False)
+    swapped = step in ("edit:swapped", "edit:moved-aside")
+    assert bool(rerun.recovered) == swapped and rerun.already_applied == swapped
+    _assert_same_store(path, trim_reference)
     assert [h["op"] for h in open_store(path).attrs["history"]] == ["trim"]
     assert _leftovers(tmp_path) == []
 
@@ -580,3 +599,9 @@ def test_cli_edit_and_info_episodes(source: Path, tmp_path: Path) -> None:
     assert res.exit_code == 0 and "nothing to do" in res.output
     res = runner.invoke(main, ["edit", "merge", "--help"])
     assert res.exit_code == 0 and "Merge datasets" in res.output
+
+
+@pytest.mark.parametrize("command", ["delete", "keep", "split", "trim", "rename-task", "merge"])
+def test_every_edit_command_has_help(command: str) -> None:
+    result = CliRunner().invoke(main, ["edit", command, "--help"])
+    assert result.exit_code == 0 and "Usage:" in result.output, result.output
