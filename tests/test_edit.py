@@ -591,6 +591,10 @@ def test_cli_edit_and_info_episodes(source: Path, tmp_path: Path) -> None:
         main, ["edit", "trim", str(out), "--episodes", "0", "--end", "3", "--in-place", "--json"]
     )
     assert res.exit_code == 0, res.output
+    res = runner.invoke(main, ["info", str(out)])
+    assert (
+        'history: 2 edit(s), the last trim {"episodes": [0], "start": null, "end": 3}' in res.output
+    )
     res = runner.invoke(main, ["info", str(out), "--episodes", "--json"])
     assert [r["length"] for r in __import__("json").loads(res.output)] == [3, 6, 8]
     res = runner.invoke(

@@ -3,6 +3,7 @@ step, episode-length and success-step statistics."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +82,7 @@ def store_info(path: str | Path) -> dict[str, Any]:
         "bytes_per_step": (total_disk / steps) if steps else None,
         "raw_bytes_per_step": (total_raw / steps) if steps else None,
         "arrays": arrays,
+        "history": store.attrs.get("history") or [],  # the edits that made it (store/edit.py)
         "uncommitted_tail": any(a.shape[0] > steps for a in store.arrays.values()),
         "stats_current": store.stats_current(),
     }
@@ -118,6 +120,12 @@ def format_info(info: dict[str, Any]) -> str:
         lines.append(
             f"  {a['key']:34s} {str(tuple(a['shape'])):22s} {a['dtype']:8s} {chunks:18s} "
             f"{a['bytes_on_disk'] / 1e6:8.2f}MB {ratio:>6s}"
+        )
+    if info.get("history"):
+        last = info["history"][-1]
+        lines.append(
+            f"  history: {len(info['history'])} edit(s), the last {last.get('op')} "
+            f"{json.dumps(last.get('args'))} at {last.get('time')}"
         )
     if info["uncommitted_tail"]:
         lines.append(
