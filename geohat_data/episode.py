@@ -21,12 +21,15 @@ class CameraFrames:
     rgb: (T, H, W, 3) uint8. pointmap: (T, H, W, 3) float32, XYZ in the camera's own OpenCV frame
     (x right, y down, z forward) multiplied by the PointMap scale, 0 where invalid.
     pointmap_valid: (T, H, W) bool. intrinsic_cv: (3, 3) or (T, 3, 3) float, pixels.
+    cam_pose_wrt_base: (T, 4, 4) float, the camera-to-base transform of each step (p_base =
+    R p_cam + t, metres, the same OpenCV camera axes), or None where the source does not know it.
     """
 
     rgb: np.ndarray
     pointmap: np.ndarray
     pointmap_valid: np.ndarray
     intrinsic_cv: np.ndarray
+    cam_pose_wrt_base: np.ndarray | None = None
 
     def per_step_intrinsics(self) -> np.ndarray:
         """(T, 3, 3) float32, repeating a constant K."""
@@ -86,6 +89,23 @@ class Episode:
                 raise ValueError(
                     f"{name}/intrinsic_cv must be (3, 3) or ({t}, 3, 3); got {k.shape}"
                 )
+            if cam.cam_pose_wrt_base is not None:
+                pose = np.asarray(cam.cam_pose_wrt_base)
+                if pose.shape != (t, 4, 4):
+                    raise ValueError(
+                        f"{name}/cam_pose_wrt_base must be {(t, 4, 4)}; got {pose.shape}"
+                    )
+                if not np.all(np.isfinite(pose)):
+                    raise ValueError(f"{name}/cam_pose_wrt_base has non-finite values")
+                r = pose[:, :3, :3].astype(np.float64)
+                ortho = np.abs(r @ np.swapaxes(r, 1, 2) - np.eye(3)).max(axis=(1, 2))
+                rigid = (ortho < 1e-4) & (np.linalg.det(r) > 0)
+                rigid &= np.abs(pose[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1) < 1e-6
+                if not rigid.all():
+                    t_bad = int(np.argwhere(~rigid)[0, 0])
+                    raise ValueError(
+                        f"{name}/cam_pose_wrt_base at step {t_bad} is not a rigid transform"
+                    )
         for key, arr in (("state", self.state), ("action", self.action)):
             if not np.all(np.isfinite(arr)):
                 bad = np.argwhere(~np.isfinite(arr))[0]

@@ -128,3 +128,14 @@ def pose_array(pose: Any) -> np.ndarray:
     """(b, 7) float64 of a batched ManiSkill Pose (its `raw_pose`) or any (b, 7) array-like."""
     raw = getattr(pose, "raw_pose", pose)
     return to_numpy(raw).astype(np.float64).reshape(-1, 7)
+
+
+def camera_pose_wrt_base(extrinsic_cv: np.ndarray, base_pose_world: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) float64 camera-to-base transforms (OpenCV camera axes) from ManiSkill's
+    world-to-camera `extrinsic_cv` (..., 3, 4) and the base-to-world transforms (..., 4, 4)."""
+    ext = np.asarray(extrinsic_cv, dtype=np.float64)
+    world_to_cam = np.zeros((*ext.shape[:-2], 4, 4))
+    world_to_cam[..., :3, :] = ext
+    world_to_cam[..., 3, 3] = 1.0
+    cam_to_world = np.linalg.inv(world_to_cam)
+    return np.linalg.inv(np.asarray(base_pose_world, dtype=np.float64)) @ cam_to_world

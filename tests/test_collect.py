@@ -89,6 +89,28 @@ def test_collect_builtin_task_truncates_at_first_success(task_name: str, tmp_pat
     # last stored step and not before it.
     flags = _replay_first_success(task_name, meta["seed"], ep.action)
     assert flags[-1] and not any(flags[:-1]), flags
+    _assert_poses_put_the_floor_at_zero(store)
+
+
+def _assert_poses_put_the_floor_at_zero(store) -> None:
+    """Each camera's recorded pose takes its valid PointMap points into the base frame, where
+    the floor (world z = 0, base_link at floor level) is at z = 0: most of the lowest points of
+    every camera lie within 1 cm of it, and no point is far below it. A pose in the wrong axes
+    or frame scatters them."""
+    assert store.has_camera_poses and store.attrs["geohat_format"]["version"] == 2
+    scale = store.attrs["pointmap"]["scale"]
+    ep = store.load_episode(0)
+    for cam, frames in ep.cameras.items():
+        pose = frames.cam_pose_wrt_base
+        assert pose.shape == (ep.length, 4, 4)
+        z_all = []
+        for t in range(0, ep.length, 10):
+            pts = frames.pointmap[t][frames.pointmap_valid[t]].astype(np.float64) / scale
+            z_all.append((pts @ pose[t, :3, :3].T + pose[t, :3, 3])[:, 2])
+        z = np.concatenate(z_all)
+        assert z.min() > -0.02, (cam, z.min())
+        lowest = np.sort(z)[: max(50, z.size // 50)]
+        assert np.mean(np.abs(lowest) < 0.01) > 0.9, (cam, np.quantile(z, [0, 0.02, 0.1]))
 
 
 def test_kill_and_resume_loses_and_repeats_nothing(tmp_path: Path) -> None:

@@ -104,6 +104,23 @@ def test_state_is_joints_without_virtual_base_plus_base_frame_tcp(
     assert np.abs(base_xy[-1] - base_xy[0]).max() > 0.01
 
 
+def test_camera_poses_in_the_base_frame(maniskill_recording_live: dict[str, Any]) -> None:
+    """Each camera's per-step pose (from the recorded extrinsic_cv and the base pose of the env
+    states) equals the live env's camera-to-base transform taken from its OpenGL model matrix."""
+    stream = iter_h5_episodes(maniskill_recording_live["h5"], keep_failed=True)
+    assert stream.camera_poses
+    episodes = list(stream)
+    live = maniskill_recording_live["cam_pose_wrt_base"]
+    for i, ep in enumerate(episodes):
+        for uid, name in fetch.CAMERAS.items():
+            pose = ep.cameras[name].cam_pose_wrt_base
+            assert pose is not None and pose.shape == (ep.length, 4, 4)
+            np.testing.assert_allclose(pose, live[uid][i][: ep.length], atol=2e-5)
+    # The head pans and tilts with the random actions: a constant pose could not pass.
+    head = episodes[0].cameras["head"].cam_pose_wrt_base
+    assert np.abs(head[-1, :3, :3] - head[0, :3, :3]).max() > 1e-3
+
+
 def test_actions_are_the_recorded_actions(maniskill_recording: Path) -> None:
     episodes = list(iter_h5_episodes(maniskill_recording, keep_failed=True))
     with h5py.File(maniskill_recording, "r") as f:
@@ -468,6 +485,7 @@ def test_convert_h5_writes_a_store_and_resumes(maniskill_recording: Path, tmp_pa
             cameras=stream.camera_sizes,
             task="PickCube-v1",
             source="maniskill_h5",
+            camera_poses=stream.camera_poses,
         ) as writer,
     ):
         writer.append(next(stream))
@@ -492,6 +510,10 @@ def test_convert_h5_writes_a_store_and_resumes(maniskill_recording: Path, tmp_pa
             np.testing.assert_allclose(
                 got.cameras[cam].pointmap, exp.cameras[cam].pointmap, atol=1e-4
             )
+            np.testing.assert_array_equal(
+                got.cameras[cam].cam_pose_wrt_base, exp.cameras[cam].cam_pose_wrt_base
+            )
+    assert store.has_camera_poses and store.attrs["geohat_format"]["version"] == 2
     again = convert_h5(maniskill_recording, out, keep_failed=True, progress=False)
     assert (again.converted, again.skipped_existing) == (0, 3)
     assert open_store(out).num_episodes == 3

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.splits import SPLIT_SEED, VAL_FRACTION, val_mask
+from geohat_data.store.layout import CAMERA_POSE
 from geohat_data.store.reader import DatasetStore, open_store
 
 
@@ -146,6 +147,11 @@ class ExportPlan:
                 pointmap=read(f"{cam}/pointmap", sl.start, sl.stop),
                 pointmap_valid=read(f"{cam}/pointmap_valid", sl.start, sl.stop),
                 intrinsic_cv=read(f"{cam}/intrinsic_cv", sl.start, sl.stop),
+                cam_pose_wrt_base=(
+                    read(f"{cam}/{CAMERA_POSE}", sl.start, sl.stop)
+                    if self.store.has_camera_poses
+                    else None
+                ),
             )
             for cam in self.cameras
         }

@@ -43,7 +43,7 @@ import numpy as np
 from geohat_data.arrays import to_numpy
 from geohat_data.embodiment import Embodiment
 from geohat_data.robots import fetch
-from geohat_data.sim.recorder import FrameRecorder
+from geohat_data.sim.recorder import FrameRecorder, base_pose_matrices
 from geohat_data.sim.rollout import Slot, run_episodes
 from geohat_data.sim.runtime import (
     env_count,
@@ -390,7 +390,7 @@ class _CollectHooks:
     def on_start(self, obs: Any, reset_ids: list[int], started_slots: dict[int, Slot]) -> None:
         started = list(started_slots)
         self.expert.reset(self.env, obs, np.array(reset_ids))
-        self.recorder.observe(obs, started)
+        self.recorder.observe(obs, started, base_pose_matrices(self.env))
         self.clipped[started] = 0
         self.running |= set(started)
         if self.noise is not None:
@@ -419,7 +419,7 @@ class _CollectHooks:
             self.history.append(info)
 
     def on_continue(self, obs: Any, still: list[int]) -> None:
-        self.recorder.observe(obs, still)
+        self.recorder.observe(obs, still, base_pose_matrices(self.env))
 
     def on_end(self, i: int, slot: Slot, obs: Any) -> None:
         """Judge env i's finished episode and emit it."""
@@ -773,7 +773,12 @@ def collect(
     }
     t_start = time.perf_counter()
     with EpisodeWriter(
-        out, embodiment=spec_embodiment(spec), cameras=camera_sizes, task=spec.task, source="sim"
+        out,
+        embodiment=spec_embodiment(spec),
+        cameras=camera_sizes,
+        task=spec.task,
+        source="sim",
+        camera_poses=True,  # every camera's pose in the base frame, from the simulator
     ) as writer:
         prior = writer.attrs.get("collection")
         _Ledger.check_matches(prior, record, out)

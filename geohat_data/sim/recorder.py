@@ -15,6 +15,7 @@ import numpy as np
 from geohat_data.arrays import to_numpy
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, pointmap_from_depth
+from geohat_data.pose import camera_pose_wrt_base
 from geohat_data.robots import fetch
 
 
@@ -39,11 +40,20 @@ def state_from_obs(obs: dict[str, Any], terms: list[str], extras: list[str]) -> 
     return np.concatenate(parts, axis=1)
 
 
+def base_pose_matrices(env: Any) -> np.ndarray:
+    """(num_envs, 4, 4) base_link-to-world transforms of the env's robot, now."""
+    from geohat_data.pose import pose_array, pose_to_matrix
+
+    agent = getattr(env, "unwrapped", env).agent
+    return pose_to_matrix(pose_array(agent.base_link.pose))
+
+
 @dataclass
 class _Buffer:
     rgb: dict[str, list[np.ndarray]] = field(default_factory=dict)
     depth: dict[str, list[np.ndarray]] = field(default_factory=dict)
     K: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    pose: dict[str, list[np.ndarray]] = field(default_factory=dict)
     state: list[np.ndarray] = field(default_factory=list)
     action: list[np.ndarray] = field(default_factory=list)
     success: list[bool] = field(default_factory=list)
@@ -79,8 +89,15 @@ class FrameRecorder:
     def length(self, i: int) -> int:
         return len(self.buffers[i].action)
 
-    def observe(self, obs: dict[str, Any], env_ids: np.ndarray | list[int]) -> None:
-        """Record observation t of the given envs (before their action t)."""
+    def observe(
+        self,
+        obs: dict[str, Any],
+        env_ids: np.ndarray | list[int],
+        base_pose_world: np.ndarray | None = None,
+    ) -> None:
+        """Record observation t of the given envs (before their action t). `base_pose_world`:
+        (num_envs, 4, 4) robot base-to-world transforms; with it each camera's pose in the base
+        frame is recorded too (from the camera's world-to-camera `extrinsic_cv`)."""
         state = state_from_obs(obs, self.state_terms, self.extras)
         sensors = obs["sensor_data"]
         params = obs["sensor_param"]
@@ -88,22 +105,28 @@ class FrameRecorder:
         for uid in self.cameras:
             if uid not in sensors:
                 raise KeyError(f"observation has no sensor_data/{uid} (has: {sorted(sensors)})")
+            pose = None
+            if base_pose_world is not None:
+                pose = camera_pose_wrt_base(to_numpy(params[uid]["extrinsic_cv"]), base_pose_world)
             images[uid] = (
                 to_numpy(sensors[uid]["rgb"]),
                 to_numpy(sensors[uid]["depth"]),
                 to_numpy(params[uid]["intrinsic_cv"]),
+                pose,
             )
         for i in env_ids:
             i = int(i)
             buf = self.buffers[i]
             buf.state.append(state[i])
             for uid, name in self.cameras.items():
-                rgb, depth, K = images[uid]
+                rgb, depth, K, pose = images[uid]
                 buf.rgb.setdefault(name, []).append(rgb[i])
                 buf.depth.setdefault(name, []).append(
                     depth[i, ..., 0] if depth.ndim == 4 else depth[i]
                 )
                 buf.K.setdefault(name, []).append(K[i])
+                if pose is not None:
+                    buf.pose.setdefault(name, []).append(pose[i])
 
     def act(
         self, actions: np.ndarray, success: np.ndarray, env_ids: np.ndarray | list[int]
@@ -129,11 +152,15 @@ class FrameRecorder:
             pointmap, valid = pointmap_from_depth(
                 depth, K, scale=self.scale, max_depth_m=self.max_depth_m
             )
+            poses = buf.pose.get(name, [])
+            if poses and len(poses) < n:
+                raise ValueError(f"camera {name}: poses recorded for {len(poses)} of {n} steps")
             cams[name] = CameraFrames(
                 rgb=np.ascontiguousarray(np.stack(buf.rgb[name][:n]).astype(np.uint8)),
                 pointmap=pointmap,
                 pointmap_valid=valid,
                 intrinsic_cv=K,
+                cam_pose_wrt_base=np.stack(poses[:n]).astype(np.float32) if poses else None,
             )
         return Episode(
             cameras=cams,

@@ -6,6 +6,7 @@ Keys are paths under the store's `data/` group: `<camera>/<name>` for per-camera
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +21,11 @@ from geohat_data.config import (
 )
 
 DEFAULT_LAYOUT = "geohat_v2"
+
+
+# The optional per-camera pose array (format version 2): (T, 4, 4) float32 camera-to-base
+# transform of each step, p_base = R p_cam + t, camera axes OpenCV (x right, y down, z forward).
+CAMERA_POSE = "cam_pose_wrt_base"
 
 
 @dataclass(frozen=True)
@@ -46,8 +52,8 @@ def load_layout(name_or_path: str = DEFAULT_LAYOUT) -> dict[str, Any]:
         base = load_layout(str(layout["base"]))
         layout = deep_merge(base, own)
     validate_against(layout, "layout", str(path))
-    for group in ("camera_arrays", "step_arrays"):
-        for key, spec in layout[group].items():
+    for group in ("camera_arrays", "optional_camera_arrays", "step_arrays"):
+        for key, spec in layout.get(group, {}).items():
             if spec["codec"] not in layout["codecs"]:
                 raise ConfigError(
                     f"{path}: {group}/{key}/codec '{spec['codec']}' is not defined under codecs"
@@ -77,8 +83,17 @@ def array_specs(
     cameras: dict[str, dict[str, Any]],
     state_dim: int,
     action_dim: int,
+    optional: Sequence[str] = (),
 ) -> dict[str, ArraySpec]:
-    """All arrays a store with these cameras and dimensions holds, keyed by path under data/."""
+    """All arrays a store with these cameras and dimensions holds, keyed by path under data/;
+    `optional`: names under the layout's `optional_camera_arrays` it holds too (every camera)."""
+    extra = layout.get("optional_camera_arrays", {})
+    unknown = [name for name in optional if name not in extra]
+    if unknown:
+        raise ConfigError(
+            f"layout '{layout.get('name')}' has no optional camera array {unknown[0]!r} "
+            f"(has: {sorted(extra)})"
+        )
 
     def spec_of(key: str, spec: dict[str, Any], sizes: dict[str, int]) -> ArraySpec:
         shape = _resolve_shape(spec["step_shape"], sizes, key)
@@ -91,6 +106,8 @@ def array_specs(
         sizes = {"{H}": int(cam_info["height"]), "{W}": int(cam_info["width"])}
         for name, spec in layout["camera_arrays"].items():
             specs[f"{cam}/{name}"] = spec_of(f"{cam}/{name}", spec, sizes)
+        for name in optional:
+            specs[f"{cam}/{name}"] = spec_of(f"{cam}/{name}", extra[name], sizes)
     for name, spec in layout["step_arrays"].items():
         specs[name] = spec_of(name, spec, {"{S}": state_dim, "{A}": action_dim})
     return specs

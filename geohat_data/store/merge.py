@@ -44,6 +44,12 @@ def episode_identity(meta: dict[str, Any]) -> tuple[Any, ...]:
     )
 
 
+def _stored_layout(store: DatasetStore) -> dict[str, Any]:
+    """The layout of the arrays every store has (the optional ones are compared by presence)."""
+    layout = store.attrs["geohat_format"]["layout"]
+    return {k: v for k, v in layout.items() if k != "optional_camera_arrays"}
+
+
 def _compatibility(a: DatasetStore, b: DatasetStore) -> list[str]:
     problems = []
     for key in ("embodiment", "pointmap", "control_hz"):
@@ -53,8 +59,11 @@ def _compatibility(a: DatasetStore, b: DatasetStore) -> list[str]:
     cams_b = {c: (v["height"], v["width"]) for c, v in b.attrs["cameras"].items()}
     if cams_a != cams_b:
         problems.append(f"cameras differ ({cams_a} vs {cams_b})")
-    if a.attrs["geohat_format"]["layout"] != b.attrs["geohat_format"]["layout"]:
+    if _stored_layout(a) != _stored_layout(b):
         problems.append("on-disk layouts differ (chunks, codecs or dtypes)")
+    if a.has_camera_poses != b.has_camera_poses:
+        with_poses = a.path if a.has_camera_poses else b.path
+        problems.append(f"only {with_poses} has camera poses (cam_pose_wrt_base)")
     return problems
 
 
@@ -97,6 +106,7 @@ def merge_stores(
         task=task,
         source=sources[0] if len(sources) == 1 else "mixed",
         layout=first.attrs["geohat_format"]["layout"],
+        camera_poses=first.has_camera_poses,
     ) as writer:
         problems = _compatibility(first, open_store(out)) if writer.num_episodes else []
         if problems:

@@ -23,8 +23,12 @@ from geohat_data.store.integrity import (
     explain_unopenable,
     is_interrupted_creation,
 )
+from geohat_data.store.layout import CAMERA_POSE
 
-FORMAT_VERSION = 1
+# 2: stores may hold the optional per-camera arrays of their layout (`cam_pose_wrt_base`);
+# format 1 stores (without them) stay readable and appendable.
+FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 EPISODE_ENDS = "meta/episode_ends"
 EPISODE_META = "meta/episodes"
 POINTMAP_ACC = "meta/pointmap_acc"
@@ -79,10 +83,11 @@ class DatasetStore:
         self.root = zarr.open_group(str(self.path), mode="r", zarr_format=3)
         self.attrs: dict[str, Any] = dict(self.root.attrs)
         fmt = self.attrs.get("geohat_format", {})
-        if fmt.get("version") != FORMAT_VERSION:
+        if fmt.get("version") not in READABLE_FORMAT_VERSIONS:
             raise StoreError(
-                f"{self.path}: not a geohat dataset of format version {FORMAT_VERSION} "
-                f"(root attribute geohat_format = {fmt or 'missing'})"
+                f"{self.path}: not a geohat dataset of format version "
+                f"{' or '.join(map(str, READABLE_FORMAT_VERSIONS))} (root attribute "
+                f"geohat_format = {fmt or 'missing'}; a newer geohat-data may read it)"
             )
         self.arrays = all_arrays(self.root["data"])
         ends = checked_read(self.path, self.root[EPISODE_ENDS]).astype(np.int64)
@@ -120,6 +125,11 @@ class DatasetStore:
     def embodiment(self) -> Embodiment:
         return Embodiment(self.attrs["embodiment"])
 
+    @property
+    def has_camera_poses(self) -> bool:
+        """True when every camera has its per-step pose in the base frame (`cam_pose_wrt_base`)."""
+        return all(f"{cam}/{CAMERA_POSE}" in self.arrays for cam in self.cameras)
+
     def episode_slice(self, index: int) -> slice:
         if not 0 <= index < self.num_episodes:
             raise IndexError(
@@ -156,6 +166,11 @@ class DatasetStore:
                 pointmap=self.read(f"{cam}/pointmap", sl.start, sl.stop),
                 pointmap_valid=self.read(f"{cam}/pointmap_valid", sl.start, sl.stop),
                 intrinsic_cv=self.read(f"{cam}/intrinsic_cv", sl.start, sl.stop),
+                cam_pose_wrt_base=(
+                    self.read(f"{cam}/{CAMERA_POSE}", sl.start, sl.stop)
+                    if self.has_camera_poses
+                    else None
+                ),
             )
             for cam in self.cameras
         }

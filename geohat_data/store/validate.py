@@ -24,6 +24,7 @@ from geohat_data.store.integrity import (
     has_checksums,
     scan_chunks,
 )
+from geohat_data.store.layout import CAMERA_POSE
 from geohat_data.store.reader import (
     EPISODE_ENDS,
     EPISODE_META,
@@ -84,6 +85,16 @@ def _check_structure(store: DatasetStore, report: ValidationReport) -> None:
                 f"{cam}/intrinsic_cv": (3, 3),
             }
         )
+    poses = {f"{cam}/{CAMERA_POSE}" for cam in store.attrs["cameras"]}
+    present = poses & set(store.arrays)
+    if present or "camera_poses" in store.attrs:
+        if store.attrs["geohat_format"].get("version", 1) < 2:
+            report.errors.append(f"data/*/{CAMERA_POSE}: camera poses in a format version 1 store")
+        if "camera_poses" not in store.attrs:
+            report.errors.append(
+                f"data/*/{CAMERA_POSE} present, root attribute camera_poses missing"
+            )
+        expect.update({key: (4, 4) for key in poses})
     for key, step_shape in expect.items():
         if key not in store.arrays:
             report.errors.append(f"data/{key}: missing")
@@ -209,12 +220,40 @@ def _check_values(
                 report.errors.append(
                     f"data/{cam}/intrinsic_cv[{s}:{e}] (episode {i}): non-finite or non-positive focal length"
                 )
+            if store.has_camera_poses:
+                _check_poses(
+                    store.read(f"{cam}/{CAMERA_POSE}", s, e),
+                    f"data/{cam}/{CAMERA_POSE}",
+                    s,
+                    i,
+                    report,
+                )
             if int(acc[cam]["count"][i]) != int(valid.sum()):
                 report.errors.append(
                     f"meta/pointmap_acc/{cam}/count[{i}] = {int(acc[cam]['count'][i])}, but episode {i} "
                     f"has {int(valid.sum())} valid pixels"
                 )
     bar.close()
+
+
+def _check_poses(
+    pose: np.ndarray, where: str, start: int, episode: int, report: ValidationReport
+) -> None:
+    """Rigid transforms: finite, last row (0, 0, 0, 1), a rotation block with R R^T = I, det 1."""
+    r = pose[:, :3, :3].astype(np.float64)
+    ortho = np.abs(r @ np.swapaxes(r, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    bad = (
+        ~np.isfinite(pose).all(axis=(1, 2))
+        | (np.abs(pose[:, 3] - np.array([0, 0, 0, 1])).max(axis=1) > 1e-6)
+        | (ortho > 1e-4)
+        | (np.linalg.det(r) < 0)
+    )
+    if bad.any():
+        t = int(np.argwhere(bad)[0, 0])
+        report.errors.append(
+            f"{where}[{start + t}] (episode {episode}, step {t}): not a rigid transform "
+            f"({int(bad.sum())} steps)"
+        )
 
 
 def _check_stats(store: DatasetStore, report: ValidationReport) -> None:

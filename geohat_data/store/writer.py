@@ -23,6 +23,7 @@ import shutil
 import signal
 import time
 import uuid
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,7 @@ from geohat_data.episode import Episode
 from geohat_data.store.chunks import ChunkEncoder, write_rows
 from geohat_data.store.integrity import is_interrupted_creation, missing_nodes
 from geohat_data.store.layout import (
+    CAMERA_POSE,
     DEFAULT_LAYOUT,
     ArraySpec,
     array_specs,
@@ -51,6 +53,7 @@ from geohat_data.store.reader import (
     EPISODE_META,
     FORMAT_VERSION,
     POINTMAP_ACC,
+    READABLE_FORMAT_VERSIONS,
     StoreError,
     all_arrays,
     committed_episode_count,
@@ -91,6 +94,9 @@ class EpisodeWriter:
 
     Creating a store needs `embodiment`, `cameras` ({name: {"height": H, "width": W}}), `task`
     and `source`; reopening an existing one checks that any of them given still match.
+    `camera_poses=True` creates the per-camera `cam_pose_wrt_base` arrays (every episode must
+    then carry each camera's pose); a store without them ignores poses episodes carry (e.g. one
+    created before format version 2), with a warning.
     """
 
     def __init__(
@@ -105,8 +111,10 @@ class EpisodeWriter:
         layout: str | dict[str, Any] = DEFAULT_LAYOUT,
         pointmap_scale: float = POINTMAP_SCALE,
         max_depth_m: float = MAX_DEPTH_M,
+        camera_poses: bool = False,
     ) -> None:
         self.path = Path(path)
+        self._warned_poses = False
         self._lock = StoreLock(self.path).acquire()
         try:
             self._remove_leftovers()
@@ -126,6 +134,7 @@ class EpisodeWriter:
                     layout,
                     pointmap_scale,
                     max_depth_m,
+                    camera_poses,
                 )
             self._load_state()
         except BaseException:
@@ -185,6 +194,7 @@ class EpisodeWriter:
         layout_name: str | dict[str, Any],
         scale: float,
         max_depth_m: float,
+        camera_poses: bool = False,
     ) -> None:
         if isinstance(layout_name, dict):  # e.g. copied from another store's attributes
             validate_against(layout_name, "layout", f"layout '{layout_name.get('name', '?')}'")
@@ -220,6 +230,18 @@ class EpisodeWriter:
                     "pixel_center": "x = (u + 0.5 - cx) z / fx, y = (v + 0.5 - cy) z / fy",
                     "invalid_value": 0.0,
                 },
+                **(
+                    {
+                        "camera_poses": {
+                            "array": f"data/<camera>/{CAMERA_POSE}",
+                            "meaning": "camera-to-base transform per step: p_base = R p_cam + t",
+                            "camera_axes": "opencv (x right, y down, z forward)",
+                            "unit": "m",
+                        }
+                    }
+                    if camera_poses
+                    else {}
+                ),
                 "created": {
                     "by": f"geohat-data {__version__}",
                     "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -229,8 +251,9 @@ class EpisodeWriter:
         _failpoint("create:root")
         checksum = has_checksum(layout)
         data = root.create_group("data")
+        optional = (CAMERA_POSE,) if camera_poses else ()
         for spec in array_specs(
-            layout, cameras, embodiment.state_dim, embodiment.action_dim
+            layout, cameras, embodiment.state_dim, embodiment.action_dim, optional
         ).values():
             self._create_array(data, spec, layout["codecs"][spec.codec], checksum)
         _failpoint("create:data")
@@ -303,8 +326,11 @@ class EpisodeWriter:
     ) -> None:
         root = zarr.open_group(str(self.path), mode="r+", zarr_format=3)
         fmt = root.attrs.get("geohat_format", {})
-        if fmt.get("version") != FORMAT_VERSION:
-            raise StoreError(f"{self.path}: not a geohat store of format version {FORMAT_VERSION}")
+        if fmt.get("version") not in READABLE_FORMAT_VERSIONS:
+            raise StoreError(
+                f"{self.path}: not a geohat store of format version "
+                f"{' or '.join(map(str, READABLE_FORMAT_VERSIONS))} (geohat_format = {fmt})"
+            )
         attrs = dict(root.attrs)
         if embodiment is not None and attrs["embodiment"] != embodiment.to_attrs():
             raise StoreError(
@@ -451,6 +477,17 @@ class EpisodeWriter:
             columns[f"{cam}/pointmap"] = frames.pointmap.astype(np.float32, copy=False)
             columns[f"{cam}/pointmap_valid"] = frames.pointmap_valid
             columns[f"{cam}/intrinsic_cv"] = frames.per_step_intrinsics()
+            if frames.cam_pose_wrt_base is not None:
+                key = f"{cam}/{CAMERA_POSE}"
+                if key in self._data:
+                    columns[key] = np.asarray(frames.cam_pose_wrt_base, dtype=np.float32)
+                elif not self._warned_poses:
+                    self._warned_poses = True
+                    warnings.warn(
+                        f"{self.path}: the store has no camera pose arrays (created without "
+                        "them); the episodes' camera poses are not written",
+                        stacklevel=2,
+                    )
         # 1. data
         missing = [key for key in self._data if key not in columns]
         if missing:

@@ -27,6 +27,16 @@ camera_arrays:
     chunk_steps: 4096
     shard_steps: null
     codec: lowdim
+# Per-camera arrays a store holds only where its source knows them (format version 2): each
+# camera's pose in the robot base frame, camera-to-base (p_base = R p_cam + t), OpenCV camera
+# axes, per step. Written by `collect` and the h5 import; absent for bags without TF.
+optional_camera_arrays:
+  cam_pose_wrt_base:
+    dtype: float32
+    step_shape: [4, 4]
+    chunk_steps: 4096
+    shard_steps: null
+    codec: lowdim
 # Per-step vectors under data/<key>; {S}, {A} are the embodiment's state and action sizes.
 step_arrays:
   state:

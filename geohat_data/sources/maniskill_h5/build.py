@@ -16,6 +16,7 @@ import numpy as np
 from geohat_data.embodiment import Embodiment, state_names
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.geometry import pointmap_from_depth
+from geohat_data.pose import camera_pose_wrt_base, pose_to_matrix
 from geohat_data.robots import fetch
 from geohat_data.sources.maniskill_h5.options import H5ConvertOptions
 from geohat_data.sources.maniskill_h5.read import H5ConvertError, Skip, Trajectory, traj_index
@@ -93,6 +94,8 @@ def build_episode(
     cameras = _cameras(traj, cut, options, skip)
     if cameras is None:
         return None
+    for name, pose in (_camera_poses(traj, cut.steps, options) or {}).items():
+        cameras[name].cam_pose_wrt_base = pose
     meta = {
         "source": SOURCE_NAME,
         "task": task,
@@ -257,3 +260,44 @@ def _cameras(
             rgb=rgb, pointmap=pointmap, pointmap_valid=valid, intrinsic_cv=intrinsic
         )
     return cameras
+
+
+# ----------------------------------------------------------------------------- camera poses
+def _base_pose_dataset(traj: Trajectory) -> str | None:
+    """The env-state rows whose root pose, with the virtual base joints of `obs/agent/qpos`,
+    give the base pose of each row; None when the recording lacks either (MS-HAB's datasets)."""
+    qpos = traj.group.get("obs/agent/qpos")
+    if not isinstance(qpos, h5py.Dataset) or qpos.ndim != 2 or qpos.shape[1] != fetch.DOF:
+        return None
+    try:
+        return f"env_states/articulations/{traj.robot_state_key(fetch.DOF)}"
+    except H5ConvertError:
+        return None
+
+
+def camera_poses_recorded(traj: Trajectory, options: H5ConvertOptions) -> bool:
+    """Whether each mapped camera's pose in the base frame follows from the recording: its
+    `obs/sensor_param/<uid>/extrinsic_cv` (world to camera) and the robot's base pose."""
+    return _base_pose_dataset(traj) is not None and all(
+        isinstance(traj.group.get(f"obs/sensor_param/{uid}/extrinsic_cv"), h5py.Dataset)
+        for uid in options.cameras
+    )
+
+
+def _camera_poses(
+    traj: Trajectory, n: int, options: H5ConvertOptions
+) -> dict[str, np.ndarray] | None:
+    """Dataset camera name -> (n, 4, 4) float32 camera-to-base transforms (OpenCV axes)."""
+    if not camera_poses_recorded(traj, options):
+        return None
+    states = traj.group[_base_pose_dataset(traj)]
+    root_pose = np.asarray(states[:n, :7], dtype=np.float64)
+    qpos_full = np.asarray(traj.group["obs/agent/qpos"][:n], dtype=np.float64)
+    base_p, base_q = fetch.base_pose_world(root_pose, qpos_full)
+    base = pose_to_matrix(np.concatenate([base_p, base_q], axis=-1))
+    poses = {}
+    for uid, name in options.cameras.items():
+        ext = traj.group[f"obs/sensor_param/{uid}/extrinsic_cv"]
+        ext = np.asarray(ext[:n] if ext.ndim == 3 else ext[()], dtype=np.float64)
+        poses[name] = camera_pose_wrt_base(ext, base).astype(np.float32)
+    return poses

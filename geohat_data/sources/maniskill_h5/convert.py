@@ -14,7 +14,12 @@ from typing import Any
 
 from geohat_data.embodiment import Embodiment
 from geohat_data.episode import Episode
-from geohat_data.sources.maniskill_h5.build import SOURCE_NAME, build_episode, dataset_state_names
+from geohat_data.sources.maniskill_h5.build import (
+    SOURCE_NAME,
+    build_episode,
+    camera_poses_recorded,
+    dataset_state_names,
+)
 from geohat_data.sources.maniskill_h5.options import H5ConvertOptions, load_options
 from geohat_data.sources.maniskill_h5.read import H5Recording
 
@@ -104,6 +109,8 @@ class H5EpisodeStream:
             first = rec.trajectory(self.trajectory_keys[0])
             first.check_structure(self.options, self.embodiment)
             self.state_names: list[str] = dataset_state_names(first, self.embodiment, self.options)
+            # Decided by the first trajectory: a recording is recorded one way throughout.
+            self.camera_poses: bool = camera_poses_recorded(first, self.options)
         except BaseException:
             rec.close()
             raise
@@ -242,6 +249,7 @@ def convert_h5(
             task=stream.task,
             source=SOURCE_NAME,
             attrs={"conversion": {SOURCE_NAME: options.to_dict()}},
+            camera_poses=stream.camera_poses,
         ) as writer:
             done = {
                 m.get("trajectory")
