@@ -15,7 +15,7 @@ from geohat_data.cli_options import mshab_run_options, ray_options, sim_scene_op
 
 # geohat_data.export's built-in formats (tests/test_export.py checks they agree), listed here so
 # the command line loads without numpy or zarr.
-EXPORT_FORMATS = ("lerobot", "diffusion_policy", "robomimic")
+EXPORT_FORMATS = ("lerobot", "diffusion_policy", "robomimic", "mcap")
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -681,7 +681,8 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     required=True,
     type=click.Choice(EXPORT_FORMATS),
     help="Target format: lerobot (dataset v3.0: parquet + mp4; needs the [export] extra), "
-    "diffusion_policy (its ReplayBuffer zarr, format 2) or robomimic (one hdf5).",
+    "diffusion_policy (its ReplayBuffer zarr, format 2), robomimic (one hdf5) or mcap (one "
+    "file for Foxglove: images, point clouds, joint states, actions; needs the [viz] extra).",
 )
 @click.option(
     "-o",
@@ -690,7 +691,7 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     type=click.Path(path_type=Path),
     required=True,
     help="Output folder (lerobot; diffusion_policy, e.g. OUT.zarr) or file (robomimic, e.g. "
-    "OUT.hdf5); must not exist.",
+    "OUT.hdf5; mcap, e.g. OUT.mcap); must not exist.",
 )
 @click.option("--episodes", default=None, help="Episodes to export, e.g. 0,2-5 (default: all).")
 @click.option("--cameras", default=None, help="Cameras to export, e.g. head,wrist (default: all).")
@@ -722,6 +723,13 @@ def merge(inputs: tuple[Path, ...], out: Path, task: str | None) -> None:
     help="lerobot: lossless codec of the 12-bit depth videos (each file is decoded again and "
     "checked; hevc's lossless mode was measured to alter small frames here).",
 )
+@click.option(
+    "--point-stride",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="mcap: point clouds from every N-th PointMap pixel per axis (1: every valid pixel).",
+)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 def export_cmd(
@@ -735,6 +743,7 @@ def export_cmd(
     pointmaps: bool,
     video_codec: str,
     depth_codec: str,
+    point_stride: int,
     no_progress: bool,
     as_json: bool,
 ) -> None:
@@ -758,6 +767,8 @@ def export_cmd(
             options=(
                 {"pointmaps": pointmaps, "video_codec": video_codec, "depth_codec": depth_codec}
                 if fmt == "lerobot"
+                else {"point_stride": point_stride}
+                if fmt == "mcap"
                 else {}
             ),
         )

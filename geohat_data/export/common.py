@@ -225,6 +225,7 @@ _BUILTIN = {
     "diffusion_policy": "geohat_data.export.diffusion_policy",
     "robomimic": "geohat_data.export.robomimic",
     "lerobot": "geohat_data.export.lerobot",
+    "mcap": "geohat_data.export.mcap",
 }
 
 
