@@ -32,6 +32,8 @@ VARIANTS = [
     ("lerobot depth HEVC lossless", "lerobot", "lr_hevc", {"depth_codec": "hevc"}),
     ("lerobot AV1 4:2:0 crf 30", "lerobot", "lr_av1", {"video_codec": "av1"}),
     ("lerobot --pointmaps", "lerobot", "lr_pm", {"pointmaps": True}),
+    ("mcap (zstd chunks)", "mcap", "out.mcap", {}),
+    ("mcap --point-stride 2", "mcap", "out_s2.mcap", {"point_stride": 2}),
 ]
 
 

@@ -265,7 +265,7 @@ def test_cli_selection_stride_and_no_poses(plain_store: Path, tmp_path: Path) ->
     )
     assert result.exit_code == 0, result.output
     assert "camera pose of wrist: the store has no data/wrist/cam_pose_wrt_base" in result.output
-    assert "every 2th pixel per axis" in result.output
+    assert "point_stride 2: one pixel in 2 per axis" in result.output
     summary, topics, metadata, _ = read_mcap(out)
     assert set(topics) == {
         "/wrist/image_raw",

@@ -404,7 +404,7 @@ def _report(
         )
         note = f"foxglove.PointCloud, valid points in metres, frame {optical_frame(cam)}"
         if stride > 1:
-            note += f", every {stride}th pixel per axis"
+            note += f", one pixel in {stride} per axis"
         report.add_key(f"/{cam}/points", (n_points[cam], 3), np.float32, 0, note)
     if posed:
         report.add_key(
@@ -435,7 +435,7 @@ def _report(
     )
     if stride > 1:
         report.leave_out(
-            "PointMap resolution", f"point_stride {stride}: every {stride}th pixel per axis"
+            "PointMap resolution", f"point_stride {stride}: one pixel in {stride} per axis"
         )
     joint_dims = {i for _, p, v in pairs for i in (p, v) if i is not None}
     other = [n for i, n in enumerate(emb.state_names) if i not in joint_dims]
