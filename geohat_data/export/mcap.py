@@ -219,12 +219,12 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
     is_val = plan.is_val()
     f32 = fm.PackedElementFieldNumericType.Float32
     u8 = fm.PackedElementFieldNumericType.Uint8
-    fields = [
-        fm.PackedElementField(
-            name=name, offset=POINT_DTYPE.fields[name][1], type=f32 if kind == "<f4" else u8
+    fields = []  # the cloud's field table, read off POINT_DTYPE so the two cannot disagree
+    for name in POINT_DTYPE.names:
+        kind, offset = POINT_DTYPE.fields[name][:2]
+        fields.append(
+            fm.PackedElementField(name=name, offset=offset, type=f32 if kind.kind == "f" else u8)
         )
-        for name, kind in ((n, POINT_DTYPE.fields[n][0].str) for n in POINT_DTYPE.names)
-    ]
     identity = fm.Pose(position=fm.Vector3(), orientation=fm.Quaternion(w=1.0))
     codec = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, None: None}[compression]
     counts: dict[str, int] = {}
