@@ -631,10 +631,62 @@ def train_expert_cmd(
     show_default=True,
     help="Steps shown in the contact sheet.",
 )
-def view(path: Path, episode: int, out_dir: Path, fps: int | None, sheet_steps: int) -> None:
+@click.option(
+    "--rerun",
+    "use_rerun",
+    is_flag=True,
+    help="3D viewer instead of the MP4: both cameras posed under the base frame, RGB, "
+    "PointMaps as coloured point clouds, validity, state / action series (needs the [viz] "
+    "extra). Needs --save, --web or a display for the native viewer.",
+)
+@click.option("--episodes", default=None, help="--rerun: episodes, e.g. 0,2-5 (default: all).")
+@click.option(
+    "--save",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="--rerun: write the recording to this .rrd (made on demand: do not keep it as data).",
+)
+@click.option("--web", is_flag=True, help="--rerun: serve rerun's web viewer on localhost.")
+@click.option(
+    "--web-port", type=int, default=None, help="--rerun --web: HTTP port (default: free)."
+)
+@click.option(
+    "--point-stride",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="--rerun: keep every N-th pixel row and column of the point clouds.",
+)
+@click.option(
+    "--recording-per-episode",
+    is_flag=True,
+    help="--rerun: one recording per episode (--save writes OUT_ep<N>.rrd each) instead of "
+    "all episodes on one timeline.",
+)
+def view(
+    path: Path,
+    episode: int,
+    out_dir: Path,
+    fps: int | None,
+    sheet_steps: int,
+    use_rerun: bool,
+    episodes: str | None,
+    save: Path | None,
+    web: bool,
+    web_port: int | None,
+    point_stride: int,
+    recording_per_episode: bool,
+) -> None:
     """Render episode N of the dataset at PATH: an MP4 of both cameras (RGB and coloured
-    PointMap depth) and a PNG contact sheet (RGB, depth, validity, action dims over time)."""
+    PointMap depth) and a PNG contact sheet (RGB, depth, validity, action dims over time).
+    With --rerun, show the episodes in rerun's 3D viewer instead."""
     from geohat_data.store.reader import StoreError
+
+    if use_rerun:
+        _view_rerun(path, episodes, save, web, web_port, point_stride, recording_per_episode)
+        return
+    if episodes or save or web or recording_per_episode:
+        _fail("--episodes, --save, --web and --recording-per-episode go with --rerun")
     from geohat_data.view import render_episode
 
     try:
@@ -642,6 +694,58 @@ def view(path: Path, episode: int, out_dir: Path, fps: int | None, sheet_steps: 
     except (StoreError, IndexError) as exc:
         _fail(str(exc))
     click.echo(f"video: {out['video']}\ncontact sheet: {out['sheet']}")
+
+
+def _view_rerun(
+    path: Path,
+    episodes: str | None,
+    save: Path | None,
+    web: bool,
+    web_port: int | None,
+    point_stride: int,
+    recording_per_episode: bool,
+) -> None:
+    import time
+    import warnings
+
+    from geohat_data.export.common import ExportError, parse_episodes
+    from geohat_data.store.reader import StoreError, open_store
+    from geohat_data.view_rerun import RerunViewError, build_view, display_available
+
+    spawn = not (save or web)
+    if spawn and not display_available():
+        _fail(
+            "no display for rerun's native viewer here: pass --save OUT.rrd (open it with "
+            "`rerun OUT.rrd`) or --web (a viewer on localhost)"
+        )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        try:
+            selected = parse_episodes(episodes, open_store(path).num_episodes)
+            view = build_view(
+                path,
+                episodes=selected,
+                save=save,
+                web=web,
+                web_port=web_port,
+                spawn=spawn,
+                point_stride=point_stride,
+                recording_per_episode=recording_per_episode,
+            )
+        except (StoreError, IndexError, ExportError, RerunViewError) as exc:
+            _fail(str(exc))
+    for w in caught:
+        click.echo(f"warning: {w.message}", err=True)
+    for f in view.files:
+        click.echo(f"saved {f}")
+    if view.web_url:
+        click.echo(f"web viewer: {view.web_url}  (Ctrl-C stops it)", nl=True)
+        sys.stdout.flush()
+        try:
+            while True:  # the server lives as long as this process and its recordings
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
 
 
 @main.command()
