@@ -710,7 +710,12 @@ def _view_rerun(
 
     from geohat_data.export.common import ExportError, parse_episodes
     from geohat_data.store.reader import StoreError, open_store
-    from geohat_data.view_rerun import RerunViewError, build_view, display_available
+    from geohat_data.view_rerun import (
+        CameraPoseWarning,
+        RerunViewError,
+        build_view,
+        display_available,
+    )
 
     spawn = not (save or web)
     if spawn and not display_available():
@@ -719,7 +724,7 @@ def _view_rerun(
             "`rerun OUT.rrd`) or --web (a viewer on localhost)"
         )
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", UserWarning)
+        warnings.simplefilter("always", CameraPoseWarning)
         try:
             selected = parse_episodes(episodes, open_store(path).num_episodes)
             view = build_view(

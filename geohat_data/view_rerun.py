@@ -3,7 +3,8 @@
 What each recording holds, on the sequence timeline `step`:
 
     base                          ViewCoordinates FLU (x forward, y left, z up; static)
-    base/<cam>                    Transform3D camera -> base (data/<cam>/cam_pose_wrt_base)
+    base/<cam>                    Transform3D camera -> base (data/<cam>/cam_pose_wrt_base);
+                                  ViewCoordinates RDF (OpenCV axes; static)
     base/<cam>/image              Pinhole: K per step, OpenCV axes (RDF)
     base/<cam>/image/rgb          EncodedImage (JPEG)
     base/<cam>/image/valid        SegmentationImage: 1 = valid PointMap pixel, 0 = invalid
@@ -37,11 +38,16 @@ VIZ_HINT = "pip install 'geohat-data[viz]'"
 POSE_KEY = "cam_pose_wrt_base"
 JPEG_QUALITY = 90
 # Fetch's base frame (and the convention of every embodiment here): x forward, y left, z up.
-VALID_CLASSES = ((0, "invalid", (0, 0, 0)), (1, "valid", (0, 200, 80)))
+# The mask overlays the RGB: invalid pixels tinted, valid ones left clear.
+VALID_CLASSES = ((0, "invalid", (255, 0, 200, 140)), (1, "valid", (0, 0, 0, 0)))
 
 
 class RerunViewError(ValueError):
     """A request the viewer cannot serve (missing extra, no viewer to show it in)."""
+
+
+class CameraPoseWarning(UserWarning):
+    """The store has no camera poses: each camera is shown in its own frame."""
 
 
 def import_rerun() -> Any:
@@ -151,14 +157,21 @@ def blueprint(cameras: list[str], camera_poses: bool) -> Any:
     if camera_poses:
         spatial = [rrb.Spatial3DView(origin="base", name="3D (base frame)")]
     else:
+        # Seen from just behind the camera, its cloud looks like its image at first.
+        eye = rrb.EyeControls3D(position=(0.0, -0.3, -1.0), look_target=(0.0, 0.0, 1.5))
         spatial = [
-            rrb.Spatial3DView(origin=camera_entity(c), name=f"3D {c} (camera frame)")
+            rrb.Spatial3DView(
+                origin=camera_entity(c), name=f"3D {c} (camera frame)", eye_controls=eye
+            )
             for c in cameras
         ]
     images = [rrb.Spatial2DView(origin=pinhole_entity(c), name=c) for c in cameras]
     series = [
-        rrb.TimeSeriesView(origin="state", name="state"),
-        rrb.TimeSeriesView(origin="action", name="action"),
+        # 31 state / 13 action names: a legend would hide the plot; hovering names a line.
+        rrb.TimeSeriesView(origin="state", name="state", plot_legend=rrb.PlotLegend(visible=False)),
+        rrb.TimeSeriesView(
+            origin="action", name="action", plot_legend=rrb.PlotLegend(visible=False)
+        ),
         rrb.TextLogView(origin=EVENTS_ENTITY, name="events"),
     ]
     return rrb.Blueprint(
@@ -170,6 +183,7 @@ def blueprint(cameras: list[str], camera_poses: bool) -> Any:
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
     )
 
 
@@ -177,6 +191,7 @@ def _log_static(rec: Tee | Any, store: DatasetStore, camera_poses: bool) -> None
     rr = import_rerun()
     rec.log("base", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     for cam in store.cameras:
+        rec.log(camera_entity(cam), rr.ViewCoordinates.RDF, static=True)
         rec.log(valid_entity(cam), rr.AnnotationContext(list(VALID_CLASSES)), static=True)
         if not camera_poses:
             # Documented fallback: the camera frame is the base frame (identity).
@@ -317,6 +332,7 @@ def build_view(
         warnings.warn(
             f"{store.path}: no data/<cam>/{POSE_KEY}; each camera is placed at the base origin "
             "with the base's rotation (its 3D view shows the camera's own frame)",
+            CameraPoseWarning,
             stacklevel=2,
         )
     bp = blueprint(store.cameras, camera_poses)

@@ -22,6 +22,7 @@ from geohat_data.episode import CameraFrames  # noqa: E402
 from geohat_data.store import writer as writer_module  # noqa: E402
 from geohat_data.store.reader import DatasetStore, open_store  # noqa: E402
 from geohat_data.view_rerun import (  # noqa: E402
+    CameraPoseWarning,
     RerunViewError,
     build_view,
     episode_file,
@@ -44,6 +45,12 @@ def store(store_path: Path) -> DatasetStore:
     return open_store(store_path)
 
 
+def _concat(batches: list) -> pa.Table:
+    """One table of an entity's chunks (their components may differ: missing ones are null)."""
+    tables = [pa.Table.from_batches([b]) for b in batches]
+    return pa.concat_tables(tables, promote_options="permissive")
+
+
 class Rrd:
     """One recording of an .rrd: entity path -> its temporal rows (sorted by step) and its
     static rows, as pyarrow tables."""
@@ -58,13 +65,8 @@ class Rrd:
         for chunk in reader.stream(store=entry):
             batch = chunk.to_record_batch()
             (static if chunk.is_static else temporal)[chunk.entity_path].append(batch)
-        self.static = {e: pa.Table.from_batches(b) for e, b in static.items()}
-        self.temporal = {
-            e: pa.concat_tables(
-                [pa.Table.from_batches([b]) for b in bs], promote_options="permissive"
-            ).sort_by("step")
-            for e, bs in temporal.items()
-        }
+        self.static = {e: _concat(bs) for e, bs in static.items()}
+        self.temporal = {e: _concat(bs).sort_by("step") for e, bs in temporal.items()}
 
     def steps(self, entity: str) -> np.ndarray:
         return np.asarray(self.temporal[entity].column("step").to_pylist())
@@ -95,7 +97,7 @@ def _packed_rgba(rgb: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def one_timeline(store_path: Path, tmp_path_factory: pytest.TempPathFactory) -> Rrd:
     out = tmp_path_factory.mktemp("rrd") / "all.rrd"
-    with pytest.warns(UserWarning, match=NO_POSES):
+    with pytest.warns(CameraPoseWarning, match=NO_POSES):
         view = build_view(store_path, save=out, point_stride=2, progress=False)
     assert view.files == [out] and view.web_url is None and not view.camera_poses
     return Rrd(out)
@@ -149,7 +151,9 @@ def test_images_mask_and_pinhole(one_timeline: Rrd, store: DatasetStore) -> None
     assert one_timeline.cell("/base/head/image", "Pinhole:resolution", row) == [[32.0, 32.0]]
     # Fallback without poses: identity camera -> base, logged once.
     static = one_timeline.static["/base/head"]
-    assert static.column("Transform3D:translation").to_pylist() == [[[0.0, 0.0, 0.0]]]
+    assert [t for t in static.column("Transform3D:translation").to_pylist() if t] == [
+        [[0.0, 0.0, 0.0]]
+    ]
 
 
 def test_scalar_series_named_from_the_embodiment(one_timeline: Rrd, store: DatasetStore) -> None:
@@ -183,7 +187,7 @@ def test_success_step_marked(one_timeline: Rrd, store: DatasetStore) -> None:
 
 
 def test_one_recording_per_episode(store_path: Path, store: DatasetStore, tmp_path: Path) -> None:
-    with pytest.warns(UserWarning, match=NO_POSES):
+    with pytest.warns(CameraPoseWarning, match=NO_POSES):
         view = build_view(
             store_path,
             episodes=[3, 1],
@@ -205,7 +209,7 @@ def test_one_recording_per_episode(store_path: Path, store: DatasetStore, tmp_pa
 
 
 def test_web_viewer_is_served(store_path: Path, tmp_path: Path) -> None:
-    with pytest.warns(UserWarning, match=NO_POSES):
+    with pytest.warns(CameraPoseWarning, match=NO_POSES):
         view = build_view(
             store_path, episodes=[0], save=tmp_path / "w.rrd", web=True, progress=False
         )
@@ -226,7 +230,8 @@ def test_cli(
     args = ["view", str(store_path), "--rerun", "--episodes", "0,2-3", "--point-stride", "4"]
     res = runner.invoke(main, [*args, "--save", str(out)])
     assert res.exit_code == 0, res.output
-    assert f"saved {out}" in res.output and "cam_pose_wrt_base" in res.output
+    assert f"saved {out}" in res.output and "warning: " in res.output
+    assert "cam_pose_wrt_base" in res.output
     rrd = Rrd(out)
     rows = np.concatenate(
         [np.arange(*store.episode_slice(i).indices(store.num_steps)) for i in (0, 2, 3)]
