@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-import zarr
 from click.testing import CliRunner
 
 pytest.importorskip("foxglove")
@@ -120,13 +119,28 @@ def plain_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def posed_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The small store plus data/<cam>/cam_pose_wrt_base for both cameras."""
-    path = small_store(tmp_path_factory.mktemp("mcap_posed") / "s.zarr")
-    data = zarr.open_group(path, mode="r+")["data"]
+def posed_store(plain_store: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The small store's episodes with data/<cam>/cam_pose_wrt_base for both cameras, written
+    through the store writer."""
+    from geohat_data.store.reader import open_store
+    from geohat_data.store.writer import EpisodeWriter
+
+    src = open_store(plain_store)
+    path = tmp_path_factory.mktemp("mcap_posed") / "s.zarr"
     steps = sum(LENGTHS)
-    for i, cam in enumerate(("head", "wrist")):
-        data[cam].create_array("cam_pose_wrt_base", data=random_poses(steps, i))
+    poses = {cam: random_poses(steps, i) for i, cam in enumerate(("head", "wrist"))}
+    cams = {
+        c: {k: v for k, v in i.items() if k in ("height", "width")}
+        for c, i in src.attrs["cameras"].items()
+    }
+    with EpisodeWriter(
+        path, embodiment=src.embodiment, cameras=cams, task="t", source="sim", camera_poses=True
+    ) as w:
+        for i in range(src.num_episodes):
+            ep, sl = src.load_episode(i), src.episode_slice(i)
+            for cam, pose in poses.items():
+                ep.cameras[cam].cam_pose_wrt_base = pose[sl]
+            w.append(ep)
     return path
 
 

@@ -7,7 +7,6 @@ import io
 import sys
 import urllib.request
 from collections import defaultdict
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +17,6 @@ rr = pytest.importorskip("rerun")
 pa = pytest.importorskip("pyarrow")
 
 from geohat_data.cli import main  # noqa: E402
-from geohat_data.episode import CameraFrames  # noqa: E402
-from geohat_data.store import writer as writer_module  # noqa: E402
 from geohat_data.store.reader import DatasetStore, open_store  # noqa: E402
 from geohat_data.view_rerun import (  # noqa: E402
     CameraPoseWarning,
@@ -255,12 +252,6 @@ def test_missing_extra_names_it(monkeypatch: pytest.MonkeyPatch) -> None:
         import_rerun()
 
 
-POSES_WRITTEN = "cam_pose_wrt_base" in Path(writer_module.__file__).read_text() and (
-    "cam_pose_wrt_base" in {f.name for f in fields(CameraFrames)}
-)
-
-
-@pytest.mark.skipif(not POSES_WRITTEN, reason="the store writer has no cam_pose_wrt_base yet")
 def test_camera_poses_from_the_store(tmp_path: Path) -> None:
     from geohat_data.embodiment import Embodiment
     from geohat_data.store.writer import EpisodeWriter
@@ -277,6 +268,7 @@ def test_camera_poses_from_the_store(tmp_path: Path) -> None:
         cameras={c: {"height": 32, "width": 32} for c in CAMS},
         task="t",
         source="sim",
+        camera_poses=True,
     ) as w:
         ep = synthetic_episode(emb, 4, seed=0, size=32, K=k)
         for c in CAMS:
