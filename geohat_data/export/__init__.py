@@ -1,5 +1,6 @@
-"""Export a store to the formats people train with: one module per format (diffusion_policy,
-robomimic), registered in `common`; `export_store` is the one entry point."""
+"""Export a store to the formats people train with and look at data in: one module per format
+(lerobot, diffusion_policy, robomimic, mcap), registered in `common`; `export_store` is the one
+entry point."""
 
 from geohat_data.export.common import (
     ExportError,
