@@ -29,6 +29,8 @@ GEOHAT_EXPORT_PATH = "meta/geohat_export.json"
 # LeRobot's depth-map encoding (lerobot.configs.video: DEFAULT_DEPTH_*, DEPTH_QMAX).
 DEPTH_MIN, DEPTH_MAX, DEPTH_SHIFT, DEPTH_QMAX = 0.01, 10.0, 3.5, 4095
 INTRINSICS_NAMES = [f"k{r}{c}" for r in range(3) for c in range(3)]
+# observation.cam_pose_wrt_base.<cam>: the camera-to-base transform, row-major.
+POSE_NAMES = [f"t{r}{c}" for r in range(4) for c in range(4)]
 
 
 def _log_range(depth_min: float, depth_max: float, shift: float) -> tuple[float, float]:

@@ -241,3 +241,34 @@ def test_cli_import_resumes_after_sigkill(store: Path, tmp_path: Path) -> None:
     bad = _cli("import", str(tmp_path), "--format", "lerobot", "-o", str(tmp_path / "y.zarr"))
     assert bad.returncode == 2 and "meta/info.json" in bad.stderr
     assert "--map" in _cli("import", "--help").stdout
+
+
+def test_camera_poses_survive_every_export(tmp_path: Path) -> None:
+    """A store with camera poses: the LeRobot export carries them as 16-float features and the
+    import gives them back exactly; diffusion_policy and robomimic hold them as arrays."""
+    import h5py
+    import zarr
+
+    src = small_store(tmp_path / "posed.zarr", size=SIZE, camera_poses=True)
+    store = open_store(src)
+    export_store(src, "lerobot", tmp_path / "lr", progress=False)
+    info = json.loads((tmp_path / "lr/meta/info.json").read_text())
+    assert info["features"]["observation.cam_pose_wrt_base.head"]["shape"] == [16]
+    report = import_lerobot(tmp_path / "lr", tmp_path / "back.zarr", progress=False)
+    assert report.used["observation.cam_pose_wrt_base.wrist"] == "wrist/cam_pose_wrt_base"
+    back = open_store(tmp_path / "back.zarr")
+    assert back.has_camera_poses
+    for i in range(store.num_episodes):
+        for cam in store.cameras:
+            np.testing.assert_array_equal(
+                back.load_episode(i).cameras[cam].cam_pose_wrt_base,
+                store.load_episode(i).cameras[cam].cam_pose_wrt_base,
+            )
+    want = {cam: store.read(f"{cam}/cam_pose_wrt_base") for cam in store.cameras}
+    export_store(src, "diffusion_policy", tmp_path / "dp.zarr", progress=False)
+    dp = zarr.open_group(str(tmp_path / "dp.zarr"), mode="r", zarr_format=2)
+    np.testing.assert_array_equal(dp["data/wrist_cam_pose_wrt_base"][:], want["wrist"])
+    export_store(src, "robomimic", tmp_path / "rm.hdf5", progress=False)
+    with h5py.File(tmp_path / "rm.hdf5", "r") as f:
+        first = f["data/demo_0/obs/head_cam_pose_wrt_base"][:]
+    np.testing.assert_array_equal(first, want["head"][: store.episode_lengths[0]])

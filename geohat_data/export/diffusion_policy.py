@@ -4,6 +4,7 @@
     data/<cam>_pointmap       (N, H, W, 3) float32, metres in the camera's OpenCV frame, 0 invalid
     data/<cam>_pointmap_valid (N, H, W) bool
     data/<cam>_intrinsics     (N, 3, 3) float32, pixels (per step)
+    data/<cam>_cam_pose_wrt_base  (N, 4, 4) float32, camera-to-base (where the store has poses)
     data/state                (N, S) float32      attrs: names
     data/action               (N, A) float32      attrs: names, kinds
     meta/episode_ends         (E,) int64, exclusive ends of the episodes concatenated on axis 0
@@ -86,6 +87,8 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
         shapes[f"{cam}_pointmap"] = ((h, w, 3), np.dtype(np.float32))
         shapes[f"{cam}_pointmap_valid"] = ((h, w), np.dtype(np.bool_))
         shapes[f"{cam}_intrinsics"] = ((3, 3), np.dtype(np.float32))
+        if plan.store.has_camera_poses:
+            shapes[f"{cam}_cam_pose_wrt_base"] = ((4, 4), np.dtype(np.float32))
     shapes["state"] = ((emb.state_dim,), np.dtype(np.float32))
     shapes["action"] = ((emb.action_dim,), np.dtype(np.float32))
 
@@ -115,6 +118,8 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
             writers[f"{cam}_pointmap"].add(plan.metres(frames.pointmap))
             writers[f"{cam}_pointmap_valid"].add(frames.pointmap_valid)
             writers[f"{cam}_intrinsics"].add(frames.per_step_intrinsics())
+            if frames.cam_pose_wrt_base is not None:
+                writers[f"{cam}_cam_pose_wrt_base"].add(frames.cam_pose_wrt_base)
         writers["state"].add(ep.state.astype(np.float32, copy=False))
         writers["action"].add(ep.action.astype(np.float32, copy=False))
         episode_meta.append(_json(ep.meta))

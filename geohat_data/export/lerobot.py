@@ -58,6 +58,7 @@ from geohat_data.lerobot_v3 import (
     EPISODES_PATH,
     GEOHAT_EXPORT_PATH,
     INTRINSICS_NAMES,
+    POSE_NAMES,
     VIDEO_FILES_SIZE_IN_MB,
     VIDEO_PATH,
     depth_error_bound,
@@ -449,6 +450,12 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
             "shape": [9],
             "names": INTRINSICS_NAMES,
         }
+        if store.has_camera_poses:
+            features[f"observation.cam_pose_wrt_base.{cam}"] = {
+                "dtype": "float32",
+                "shape": [16],
+                "names": POSE_NAMES,
+            }
         if with_pointmaps:
             h, w = plan.camera_size(cam)
             features[f"observation.pointmap.{cam}"] = {
@@ -517,6 +524,10 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
                 columns[f"observation.intrinsics.{cam}"] = frames.per_step_intrinsics().reshape(
                     t, 9
                 )
+                if frames.cam_pose_wrt_base is not None:
+                    columns[f"observation.cam_pose_wrt_base.{cam}"] = np.asarray(
+                        frames.cam_pose_wrt_base, dtype=np.float32
+                    ).reshape(t, 16)
                 if with_pointmaps:
                     columns[f"observation.pointmap.{cam}"] = plan.metres(frames.pointmap)
                     columns[f"observation.pointmap_valid.{cam}"] = frames.pointmap_valid
@@ -670,6 +681,11 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
     extra["intrinsics"] = (
         "observation.intrinsics.<cam>: K row-major (k00 .. k22), pixels, per frame"
     )
+    if store.has_camera_poses:
+        extra["camera_poses"] = (
+            "observation.cam_pose_wrt_base.<cam>: camera-to-base 4x4 row-major (t00 .. t33), "
+            "p_base = R p_cam + t, camera axes OpenCV, metres, per frame"
+        )
     extra["episode_meta"] = episode_meta
     (where / GEOHAT_EXPORT_PATH).write_text(json.dumps(extra, indent=2))
 

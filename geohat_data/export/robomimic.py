@@ -8,6 +8,7 @@
         obs/<cam>_pointmap        (T, H, W, 3) float32 metres, camera OpenCV frame, 0 invalid
         obs/<cam>_pointmap_valid  (T, H, W) bool
         obs/<cam>_intrinsics      (T, 3, 3) float32, pixels
+        obs/<cam>_cam_pose_wrt_base  (T, 4, 4) float32, camera-to-base (where the store has poses)
         obs/state                 (T, S) float32
         next_obs/<key>            obs[t + 1]; the last step repeats obs[T - 1] (the store holds
                                   no observation after the last action); virtual datasets over
@@ -132,6 +133,8 @@ def write(plan: ExportPlan, where: Path, report: ExportReport) -> None:
                 arrays[f"{cam}_pointmap"] = plan.metres(frames.pointmap)
                 arrays[f"{cam}_pointmap_valid"] = frames.pointmap_valid
                 arrays[f"{cam}_intrinsics"] = frames.per_step_intrinsics()
+                if frames.cam_pose_wrt_base is not None:
+                    arrays[f"{cam}_cam_pose_wrt_base"] = frames.cam_pose_wrt_base
             arrays["state"] = ep.state.astype(np.float32, copy=False)
             for key, arr in arrays.items():
                 opts = _dataset_opts(arr.shape[1:], arr.dtype, t, compression)

@@ -224,6 +224,7 @@ class CameraSource:
     pointmap_valid: str | None = None
     intrinsics: str | None = None
     intrinsic_cv: tuple[tuple[float, ...], ...] | None = None
+    pose: str | None = None
 
 
 # ------------------------------------------------------------------------------- source
@@ -403,6 +404,7 @@ class LeRobotSource:
                     ("pointmap", f"observation.pointmap.{cam}"),
                     ("pointmap_valid", f"observation.pointmap_valid.{cam}"),
                     ("intrinsics", f"observation.intrinsics.{cam}"),
+                    ("pose", f"observation.cam_pose_wrt_base.{cam}"),
                 ):
                     if candidate in self.features:
                         entry[role] = candidate
@@ -461,6 +463,12 @@ class LeRobotSource:
             for role in ("pointmap", "pointmap_valid"):
                 if role in entry:
                     self._feature(entry[role], f"camera {cam} {role}")
+            if "pose" in entry:
+                pft = self._feature(entry["pose"], f"camera {cam} pose")
+                if [int(s) for s in pft.get("shape", [])] not in ([16], [4, 4]):
+                    raise LeRobotImportError(
+                        f"{self.root}: feature '{entry['pose']}' is not 16 floats (a 4x4 pose)"
+                    )
             k = entry.get("intrinsic_cv")
             cams[cam] = CameraSource(
                 name=cam,
@@ -472,7 +480,10 @@ class LeRobotSource:
                 pointmap_valid=entry.get("pointmap_valid"),
                 intrinsics=entry.get("intrinsics"),
                 intrinsic_cv=tuple(tuple(float(v) for v in row) for row in k) if k else None,
+                pose=entry.get("pose"),
             )
+            if cams[cam].pose:
+                self.report.used[cams[cam].pose] = f"{cam}/cam_pose_wrt_base"
             self.report.used[entry["rgb"]] = f"{cam}/rgb (decoded video)"
             if cams[cam].pointmap:
                 self.report.used[cams[cam].pointmap] = f"{cam}/pointmap (metres x scale)"
@@ -502,6 +513,13 @@ class LeRobotSource:
         for key, ft in self.features.items():
             if key not in used and not any(what == key for what, _ in self.report.left_out):
                 self.report.leave_out(key, f"{ft.get('dtype')} {ft.get('shape')}: not mapped")
+        posed = [c.pose for c in self.cameras.values() if c.pose]
+        if posed and not self.camera_poses:
+            for key in posed:
+                self.report.used.pop(key, None)
+                self.report.leave_out(
+                    key, "not every camera has a pose feature (a store holds all or none)"
+                )
         if abs(self.fps - self.embodiment.control_hz) > 1e-6:
             raise LeRobotImportError(
                 f"{self.root}: fps {self.info['fps']} differs from embodiment "
@@ -538,7 +556,9 @@ class LeRobotSource:
                 raise LeRobotImportError(f"{path}: missing (episode {row['episode_index']})")
             columns = [self.map["state"], self.map["action"], "index", "episode_index"]
             for cam in self.cameras.values():
-                columns += [c for c in (cam.intrinsics, cam.pointmap, cam.pointmap_valid) if c]
+                columns += [
+                    c for c in (cam.intrinsics, cam.pointmap, cam.pointmap_valid, cam.pose) if c
+                ]
             try:
                 self._tables = {path: self.pq.read_table(str(path), columns=columns)}
             except Exception as exc:  # pyarrow's errors differ by cause
@@ -613,8 +633,15 @@ class LeRobotSource:
                 pointmap = np.where(valid[..., None], pm_m * np.float32(scale), np.float32(0))
             else:
                 pointmap, valid = self._depth_to_pointmap(cam, row, k, scale, max_depth)
+            pose = None
+            if self.camera_poses:
+                pose = col(cam.pose).astype(np.float32).reshape(t, 4, 4)
             cameras[cam.name] = CameraFrames(
-                rgb=rgb, pointmap=pointmap.astype(np.float32), pointmap_valid=valid, intrinsic_cv=k
+                rgb=rgb,
+                pointmap=pointmap.astype(np.float32),
+                pointmap_valid=valid,
+                intrinsic_cv=k,
+                cam_pose_wrt_base=pose,
             )
         return Episode(cameras=cameras, state=state, action=action, meta=self._meta(row))
 
@@ -668,6 +695,11 @@ class LeRobotSource:
         for i in self.order():
             if chosen is None or i in chosen:
                 yield i, self.read(i)
+
+    @property
+    def camera_poses(self) -> bool:
+        """Every camera has a pose feature (a store holds poses for all cameras or none)."""
+        return all(c.pose for c in self.cameras.values())
 
     def camera_sizes(self) -> dict[str, dict[str, int]]:
         return {c.name: {"height": c.height, "width": c.width} for c in self.cameras.values()}
@@ -729,6 +761,7 @@ def import_lerobot(
             attrs={"conversion": {SOURCE_NAME: {"dataset": str(src.root), "map": mapping}}},
             pointmap_scale=float(mapping["pointmap_scale"]),
             max_depth_m=float(mapping["max_depth_m"]),
+            camera_poses=src.camera_poses,
         ) as writer:
             done = {
                 m[SOURCE_NAME]["episode_index"]
