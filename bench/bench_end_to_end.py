@@ -167,6 +167,14 @@ def main() -> None:
         help="Collect DART demonstrations (collect --action-noise); a store of the workdir "
         "collected with other noise is refused.",
     )
+    ap.add_argument(
+        "--expert-set",
+        action="append",
+        default=[],
+        metavar="KEY=V[,V...]",
+        help="Override a key of the task's expert spec for the collection, e.g. "
+        "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets).",
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
@@ -185,6 +193,13 @@ def main() -> None:
     noise = parse_action_noise(args.action_noise)
     if noise is not None:
         spec = dataclasses.replace(spec, action_noise=noise)
+    if args.expert_set:
+        expert = dict(spec.expert)
+        for item in args.expert_set:
+            key, _, value = item.partition("=")
+            values = [float(v) for v in value.split(",")]
+            expert[key] = values if len(values) > 1 else values[0]
+        spec = dataclasses.replace(spec, expert=expert)
     report = collect(
         spec,
         store,
@@ -205,6 +220,7 @@ def main() -> None:
         "minutes": args.minutes,
         "sets": args.set,
         "action_noise": args.action_noise,
+        "expert_set": args.expert_set,
         "expert_success_rate": expert_rate,
         "variants": {},
     }

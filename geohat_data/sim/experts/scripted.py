@@ -242,6 +242,7 @@ class ScriptedExpert:
         base_speed: float = 0.8,
         yaw_speed: float = 2.5,
         ik_iters: int = 8,
+        standoff_noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
@@ -251,6 +252,11 @@ class ScriptedExpert:
         self.base_speed = base_speed
         self.yaw_speed = yaw_speed
         self.ik_iters = ik_iters
+        # Half-ranges (reach m, lateral m, yaw rad) of a per-episode offset of the pick / place
+        # base standoff: demonstrations that reach from where a policy's base may stop.
+        self.standoff_noise = tuple(float(x) for x in standoff_noise)
+        if len(self.standoff_noise) != 3 or min(self.standoff_noise) < 0:
+            raise ValueError(f"standoff_noise must be 3 half-ranges >= 0, got {standoff_noise}")
         self.kin = FetchArmKinematics()
         self._plans: dict[int, _Plan] = {}
         self._ready: dict[str, np.ndarray] = {}
@@ -383,6 +389,24 @@ class ScriptedExpert:
     def _gripper_err(self, plan: _Plan, s: _State, target: np.ndarray) -> float:
         return float(np.linalg.norm(s.gripper[:3] - target))
 
+    def _episode_standoff(
+        self, plan: _Plan, s: _State, point: np.ndarray, reach: float
+    ) -> tuple[float, float, float]:
+        """The standoff facing +x with `point` `reach` ahead, moved by this episode's offset
+        (drawn once per episode from the object's start position, so a seed gives one episode)."""
+        if "standoff_offset" not in plan.data:
+            offset = np.zeros(3)
+            if any(self.standoff_noise):
+                key = np.round(np.asarray(s.obj[:3], dtype=np.float64) * 1e4).astype(np.int64)
+                rng = np.random.default_rng([int(k) & 0xFFFFFFFF for k in key])
+                offset = rng.uniform(-1.0, 1.0, 3) * np.array(self.standoff_noise)
+            plan.data["standoff_offset"] = offset
+        d_reach, d_lateral, d_yaw = plan.data["standoff_offset"]
+        target = np.asarray(point, dtype=np.float64) + np.array(
+            [-d_lateral * np.sin(d_yaw), d_lateral * np.cos(d_yaw), 0.0]
+        )
+        return self._standoff(target, float(d_yaw), reach + float(d_reach))
+
     @staticmethod
     def _standoff(point: np.ndarray, yaw: float, reach: float) -> tuple[float, float, float]:
         """Base pose facing `yaw` with `point` `reach` metres straight ahead."""
@@ -395,7 +419,7 @@ class ScriptedExpert:
     # ------------------------------------------------------------------ pick
     def _pick(self, plan: _Plan, s: _State) -> _Command:
         cube = s.obj[:3]
-        standoff = self._standoff(cube, 0.0, REACH_TOP_DOWN)
+        standoff = self._episode_standoff(plan, s, cube, REACH_TOP_DOWN)
         rot = top_down_rotation(self._closing_yaw(s))
         ready = self._ready_q(
             "top_down", top_down_rotation(np.pi / 2), np.array([REACH_TOP_DOWN, 0.0, 0.88])
@@ -672,4 +696,6 @@ def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
     kwargs = {k: spec[k] for k in ("base_gain", "yaw_gain", "base_speed", "yaw_speed") if k in spec}
     if "ik_iters" in spec:
         kwargs["ik_iters"] = int(spec["ik_iters"])
+    if "standoff_noise" in spec:
+        kwargs["standoff_noise"] = tuple(float(x) for x in spec["standoff_noise"])
     return ScriptedExpert(task=spec.get("task"), **kwargs)
