@@ -287,3 +287,34 @@ def test_envs_start_quiet_on_a_machine_without_cuda(capfd: pytest.CaptureFixture
         env.close()
     err = capfd.readouterr().err
     assert "sapien_cuda" not in err and "CUDA device was not found" not in err, err
+
+
+def test_standoff_noise_varies_where_the_pick_expert_grasps(envs: Any) -> None:
+    """With standoff_noise the pick expert stops its base at a per-episode offset and still
+    succeeds: the cube at the close, in the base frame, moves off the nominal (0.60, 0) m by up to
+    the half-ranges, and the same seed gives the same offset."""
+    env = envs("pick")
+
+    def grasp_in_base(expert: ScriptedExpert, seed: int) -> np.ndarray:
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, obs, np.array([0]))
+        at_close = None
+        for _ in range(200):
+            action = expert.act(env, obs)
+            if at_close is None and action[0, 7] < 0:
+                at_close = obs["extra"]["obj_pose_wrt_base"][0, :2].cpu().numpy().copy()
+            obs, _, _, _, info = env.step(np.clip(action[0], -1, 1))
+            if bool(info["success"][0]):
+                return at_close
+        raise AssertionError(f"seed {seed}: no success (phase {expert._plans[0].phase})")
+
+    noisy = ScriptedExpert(standoff_noise=(0.08, 0.08, 0.15))
+    spots = np.stack([grasp_in_base(noisy, seed) for seed in (200, 201, 202)])
+    nominal = grasp_in_base(ScriptedExpert(), 200)
+    assert np.abs(nominal - [0.60, 0.0]).max() < 0.03
+    assert np.abs(spots - [0.60, 0.0]).max() > 0.03  # moved
+    assert np.abs(spots - [0.60, 0.0]).max() < 0.15  # within the half-ranges (+ tracking)
+    assert np.ptp(spots, axis=0).max() > 0.02  # differs between seeds
+    np.testing.assert_allclose(grasp_in_base(noisy, 201), spots[1], atol=1e-4)
+    with pytest.raises(ValueError, match="standoff_noise"):
+        ScriptedExpert(standoff_noise=(0.1, -0.1, 0.0))
