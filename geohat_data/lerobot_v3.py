@@ -14,6 +14,7 @@ project writes code 0 exactly where a pixel is invalid (valid pixels get codes >
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -75,3 +76,16 @@ def depth_error_bound(
     log_min, log_max = _log_range(depth_min, depth_max, shift)
     step = (log_max - log_min) / DEPTH_QMAX
     return (np.asarray(depth_m) + shift) * (math.exp(step / 2) - 1) + 1e-6
+
+
+def require_av_pyarrow(what: str, error: type[Exception]) -> tuple[Any, Any, Any]:
+    """(av, pyarrow, pyarrow.parquet), or `error` naming `what` and the extra that installs them."""
+    try:
+        import av
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError as exc:
+        raise error(
+            f"the {what} needs pyarrow and av (pip install 'geohat-data[export]'): {exc}"
+        ) from None
+    return av, pa, pq

@@ -64,6 +64,7 @@ from geohat_data.lerobot_v3 import (
     depth_error_bound,
     dequantize_depth,
     quantize_depth,
+    require_av_pyarrow,
 )
 from geohat_data.store.stats import _hist_quantiles
 
@@ -101,15 +102,7 @@ DEPTH_CODECS = {
 
 
 def _require() -> tuple[Any, Any, Any]:
-    try:
-        import av
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as exc:
-        raise ExportError(
-            f"the lerobot export needs pyarrow and av (pip install 'geohat-data[export]'): {exc}"
-        ) from None
-    return av, pa, pq
+    return require_av_pyarrow("lerobot export", ExportError)
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -33,6 +33,7 @@ from geohat_data.lerobot_v3 import (
     GEOHAT_EXPORT_PATH,
     depth_error_bound,
     dequantize_depth,
+    require_av_pyarrow,
 )
 
 SOURCE_NAME = "lerobot"
@@ -49,15 +50,7 @@ class LeRobotImportError(ValueError):
 
 
 def _require() -> tuple[Any, Any, Any]:
-    try:
-        import av
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as exc:
-        raise LeRobotImportError(
-            f"the lerobot import needs pyarrow and av (pip install 'geohat-data[export]'): {exc}"
-        ) from None
-    return av, pa, pq
+    return require_av_pyarrow("lerobot import", LeRobotImportError)
 
 
 # ------------------------------------------------------------------------------- the map
