@@ -237,45 +237,47 @@ def test_rename_task_in_place(source: Path, tmp_path: Path) -> None:
     assert _leftovers(tmp_path) == []
 
 
-def test_arrays_beyond_the_episode_record_are_copied(tmp_path: Path) -> None:
-    """A layout with one more per-camera array (e.g. a camera pose per step): delete and trim
-    copy it, sliced like the others."""
+def test_camera_poses_and_layout_arrays_are_copied(tmp_path: Path) -> None:
+    """Per-camera poses (`cam_pose_wrt_base`, format 2) and an array a layout adds beyond the
+    Episode record (here a per-step vector): delete and trim copy both, sliced like the rest."""
+    src = small_store(tmp_path / "p.zarr", camera_poses=True)
+    delete_episodes(src, episodes="0", out=tmp_path / "d.zarr", progress=False)
+    _assert_copy(tmp_path / "d.zarr", src, _whole(src, [1, 2, 3, 4]), "delete")
+    got = open_store(tmp_path / "d.zarr")
+    assert (
+        got.has_camera_poses and got.attrs["camera_poses"] == open_store(src).attrs["camera_poses"]
+    )
+    trim_episodes(src, episodes="1", start=2, end=5, out=tmp_path / "t.zarr", progress=False)
+    _assert_copy(
+        tmp_path / "t.zarr", src, [(0, 0, 5), (1, 2, 5), (2, 0, 4), (3, 0, 6), (4, 0, 8)], "trim"
+    )
+
     emb = Embodiment.load("fetch_mshab")
     layout = load_layout("geohat_v2")
-    layout["camera_arrays"]["cam_pose_wrt_base"] = {
+    layout["step_arrays"]["aux"] = {
         "dtype": "float32",
-        "step_shape": [4, 4],
+        "step_shape": [2],
         "chunk_steps": 4096,
         "shard_steps": None,
         "codec": "lowdim",
     }
-    src = tmp_path / "x.zarr"
+    custom = tmp_path / "x.zarr"
     with EpisodeWriter(
-        src, embodiment=emb, cameras=SMALL_CAMERAS, task="t", source="sim", layout=layout
+        custom, embodiment=emb, cameras=SMALL_CAMERAS, task="t", source="sim", layout=layout
     ) as w:
         for i, n in enumerate((4, 6, 5)):
             ep = synthetic_episode(emb, n, seed=i, size=32)
             ep.meta.update(source="sim", task="t", success_step=n - 1)
-            poses = {
-                f"{cam}/cam_pose_wrt_base": np.random.default_rng(i)
-                .normal(size=(n, 4, 4))
-                .astype(np.float32)
-                for cam in SMALL_CAMERAS
-            }
-            w.append(ep, extra=poses)
-    delete_episodes(src, episodes="0", out=tmp_path / "d.zarr", progress=False)
-    got = open_store(tmp_path / "d.zarr")
-    assert "head/cam_pose_wrt_base" in got.arrays
-    ref = open_store(src)
+            aux = np.random.default_rng(i).normal(size=(n, 2)).astype(np.float32)
+            w.append(ep, extra={"aux": aux})
+    trim_episodes(custom, episodes="1", start=2, end=5, out=tmp_path / "xt.zarr", progress=False)
     np.testing.assert_array_equal(
-        got.read("wrist/cam_pose_wrt_base"), ref.read("wrist/cam_pose_wrt_base")[4:]
+        open_store(tmp_path / "xt.zarr").read("aux"),
+        np.concatenate(
+            [open_store(custom).read("aux")[i] for i in (range(0, 4), range(6, 9), range(10, 15))]
+        ),
     )
-    trim_episodes(src, episodes="1", start=2, end=5, out=tmp_path / "t.zarr", progress=False)
-    got = open_store(tmp_path / "t.zarr")
-    np.testing.assert_array_equal(
-        got.read("head/cam_pose_wrt_base")[4:7], ref.read("head/cam_pose_wrt_base")[6:9]
-    )
-    assert validate_store(tmp_path / "t.zarr").ok
+    assert validate_store(tmp_path / "xt.zarr").ok
 
 
 def test_where_language() -> None:

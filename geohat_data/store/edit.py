@@ -47,7 +47,7 @@ from tqdm import tqdm
 from geohat_data import __version__
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.splits import SPLIT_SEED, val_mask
-from geohat_data.store.layout import array_specs
+from geohat_data.store.layout import CAMERA_POSE, array_specs
 from geohat_data.store.lock import StoreLock
 from geohat_data.store.reader import DatasetStore, StoreError, open_store
 from geohat_data.store.validate import validate_store
@@ -65,6 +65,7 @@ _MANAGED_ATTRS = (
     "pointmap",
     "stats",
     "created",
+    "camera_poses",
     "history",
 )
 # Camera attributes the writer derives from the episodes it is given.
@@ -377,12 +378,14 @@ def _read_item(
     sl = src.episode_slice(item.index)
     a, b = sl.start + item.start, sl.start + item.end
     rows = {key: src.read(key, a, b) for key in src.arrays}
+    poses = src.has_camera_poses
     cameras = {
         cam: CameraFrames(
             rgb=rows.pop(f"{cam}/rgb"),
             pointmap=rows.pop(f"{cam}/pointmap"),
             pointmap_valid=rows.pop(f"{cam}/pointmap_valid"),
             intrinsic_cv=rows.pop(f"{cam}/intrinsic_cv"),
+            cam_pose_wrt_base=rows.pop(f"{cam}/{CAMERA_POSE}") if poses else None,
         )
         for cam in src.cameras
     }
@@ -408,6 +411,7 @@ def _writer_args(src: DatasetStore, task: str, entry: dict[str, Any]) -> dict[st
         "layout": src.attrs["geohat_format"]["layout"],
         "pointmap_scale": float(pm["scale"]),
         "max_depth_m": float(pm["valid_depth_m"][1]),
+        "camera_poses": src.has_camera_poses,
     }
 
 
@@ -415,7 +419,9 @@ def _check_arrays(src: DatasetStore) -> None:
     """Every source array must exist in a store created with the source's layout."""
     cams = {c: i for c, i in src.attrs["cameras"].items()}
     emb = src.embodiment
-    specs = array_specs(src.attrs["geohat_format"]["layout"], cams, emb.state_dim, emb.action_dim)
+    optional = (CAMERA_POSE,) if src.has_camera_poses else ()
+    layout = src.attrs["geohat_format"]["layout"]
+    specs = array_specs(layout, cams, emb.state_dim, emb.action_dim, optional)
     extra = sorted(set(src.arrays) - set(specs))
     if extra:
         raise EditError(
