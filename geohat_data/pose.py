@@ -44,6 +44,23 @@ def quat_canonical(q: np.ndarray) -> np.ndarray:
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def quat_slerp(a: np.ndarray, b: np.ndarray, w: np.ndarray | float) -> np.ndarray:
+    """Spherical linear interpolation of unit quaternions (..., 4) from a (w = 0) to b (w = 1)
+    along the shorter arc (b or -b, the same rotation): constant angular speed in w."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)[..., None]
+    dot = np.sum(a * b, axis=-1, keepdims=True)
+    b = np.where(dot < 0, -b, b)
+    theta = np.arccos(np.clip(np.abs(dot), 0.0, 1.0))
+    sin = np.sin(theta)
+    # Nearly equal rotations: sin(theta) -> 0, and the weights tend to the linear ones.
+    near = sin < 1e-9
+    safe = np.where(near, 1.0, sin)
+    wa = np.where(near, 1.0 - w, np.sin((1.0 - w) * theta) / safe)
+    wb = np.where(near, w, np.sin(w * theta) / safe)
+    return quat_normalize(wa * a + wb * b)
+
+
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b of (..., 3) vectors."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))

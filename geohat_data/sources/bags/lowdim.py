@@ -1,5 +1,5 @@
-"""Low-dimensional messages (JointState, Float64/32, Twist, TwistStamped, Odometry) parsed
-straight from their serialized bytes, ROS1 and CDR (ROS2, either byte order).
+"""Low-dimensional messages (JointState, Float64/32, Twist, TwistStamped, Odometry, TFMessage)
+parsed straight from their serialized bytes, ROS1 and CDR (ROS2, either byte order).
 
 A teleoperation bag holds ~400 low-dimensional messages per second (150 Hz joint states, 100 Hz
 commands, gripper and odometry at 50 Hz); rosbags' generic deserializer builds a full message
@@ -69,10 +69,32 @@ class Odometry(NamedTuple):
     twist: TwistWithCovariance
 
 
+class Quaternion(NamedTuple):
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class Transform(NamedTuple):
+    translation: Vector3
+    rotation: Quaternion
+
+
+class TransformStamped(NamedTuple):
+    header: Header
+    child_frame_id: str
+    transform: Transform
+
+
+class TFMessage(NamedTuple):
+    transforms: tuple[TransformStamped, ...]
+
+
 class _Cursor:
     """Reads one message body: ROS1 (packed little endian) or CDR (aligned, either order)."""
 
-    __slots__ = ("buf", "pos", "cdr", "u32", "i32", "f32", "f64", "f64x6", "np_f64")
+    __slots__ = ("buf", "pos", "cdr", "u32", "i32", "f32", "f64", "f64x6", "f64x7", "np_f64")
 
     def __init__(self, raw: bytes | memoryview, ros1: bool) -> None:
         buf = memoryview(raw)
@@ -83,7 +105,7 @@ class _Cursor:
         e = "<" if little else ">"
         self.buf, self.pos, self.cdr = buf, 0, not ros1
         self.u32, self.i32, self.f32 = _STRUCTS[e + "I"], _STRUCTS[e + "i"], _STRUCTS[e + "f"]
-        self.f64, self.f64x6 = _STRUCTS[e + "d"], _STRUCTS[e + "6d"]
+        self.f64, self.f64x6, self.f64x7 = _STRUCTS[e + "d"], _STRUCTS[e + "6d"], _STRUCTS[e + "7d"]
         self.np_f64 = np.dtype(e + "f8")
 
     def align(self, n: int) -> None:
@@ -144,7 +166,7 @@ class _Cursor:
         return rest == 0 or (self.cdr and 0 <= rest < 8)
 
 
-_STRUCTS = {e + c: struct.Struct(e + c) for e in "<>" for c in ("I", "i", "d", "f", "6d")}
+_STRUCTS = {e + c: struct.Struct(e + c) for e in "<>" for c in ("I", "i", "d", "f", "6d", "7d")}
 # JointState name lists repeat verbatim in every message: decode each distinct one once.
 _NAMES: dict[bytes, tuple[str, ...]] = {}
 _RECENT_NAMES: list[tuple[int, bytes, tuple[str, ...]]] = []  # (phase, bytes, names), latest first
@@ -215,6 +237,18 @@ def _odometry(c: _Cursor) -> Odometry:
     return Odometry(header, child, TwistWithCovariance(twist))
 
 
+def _tf_message(c: _Cursor) -> TFMessage:
+    out = []
+    for _ in range(c.uint32()):
+        header = c.header()
+        child = c.string()
+        c.align(8)
+        v = c.f64x7.unpack_from(c.buf, c.pos)  # translation x, y, z; rotation x, y, z, w
+        c.pos += 56
+        out.append(TransformStamped(header, child, Transform(Vector3(*v[:3]), Quaternion(*v[3:]))))
+    return TFMessage(tuple(out))
+
+
 _PARSERS: dict[str, Callable[[_Cursor], Any]] = {
     "sensor_msgs/msg/JointState": _joint_state,
     "std_msgs/msg/Float64": _float64,
@@ -222,6 +256,9 @@ _PARSERS: dict[str, Callable[[_Cursor], Any]] = {
     "geometry_msgs/msg/Twist": _Cursor.twist,
     "geometry_msgs/msg/TwistStamped": _twist_stamped,
     "nav_msgs/msg/Odometry": _odometry,
+    # a TF topic's transforms (the tf package's ROS1 tfMessage has the same layout)
+    "tf2_msgs/msg/TFMessage": _tf_message,
+    "tf/msg/tfMessage": _tf_message,
 }
 PARSED_TYPES = tuple(_PARSERS)
 
