@@ -31,6 +31,7 @@ cameras:
       - /head_camera/camera/color/camera_info
     depth_encoding: auto  # any lossless encoding; JPEG depth is refused
     depth_scale_m: 0.001  # RealSense 16UC1 is millimetres
+    # optical_frame: head_camera_color_optical_frame  # with tf (below): OpenCV axes, z forward
   wrist:
     color:
       - /wrist_camera/color/image_raw
@@ -47,6 +48,7 @@ cameras:
       - /wrist_camera/camera/color/camera_info
     depth_encoding: auto
     depth_scale_m: 0.001
+    # optical_frame: wrist_camera_color_optical_frame
 
 arm:
   # Follower joint state (sensor_msgs/JointState, mapped by name, any order in the message).
@@ -90,6 +92,17 @@ actions:
   arm: command            # leader / command; the follower's next state where it is stale
   gripper: command
   base: command
+
+# Camera poses from TF (optional): uncomment this section and each camera's optical_frame to
+# store data/<camera>/cam_pose_wrt_base, the optical frame's pose in base_frame at the time of
+# the colour frame each step takes. Every bag must then record TF (the chain from base_frame to
+# both optical frames: static on /tf_static, the arm's links on /tf); a dataset holds poses for
+# every episode or for none, so convert bags without TF with this section commented out.
+# tf:
+#   topics: [/tf]               # dynamic, stamped transforms (every listed topic is read)
+#   static_topics: [/tf_static] # latched transforms, valid at any time
+#   base_frame: base_link
+#   max_gap_s: 0.1              # interpolate across at most this between two /tf messages
 
 time:
   stamps: header          # header stamps where usable, bag time where a message has none

@@ -283,6 +283,25 @@ class _Sink:
                 out, embodiment=bag_map.embodiment, cameras=bag_map.camera_sizes(), task=task
             )
             self.done = _existing_segments(self.writer.episode_meta())
+            self._check_camera_poses()
+
+    def _check_camera_poses(self) -> None:
+        """An existing dataset and the map agree on camera poses: a dataset holds them for
+        every episode or for none."""
+        from geohat_data.store.layout import CAMERA_POSE
+
+        assert self.writer is not None
+        has = "camera_poses" in self.writer.attrs  # the writer's record of the pose arrays
+        if has != self.map.camera_poses:
+            self.writer.close()
+            self.writer = None
+            raise BagConvertError(
+                f"{self.out}: the dataset has {'' if has else 'no '}camera poses "
+                f"(data/<camera>/{CAMERA_POSE}) and the topic map {self.map.path} has "
+                f"{'no ' if not self.map.camera_poses else ''}tf section; a dataset holds "
+                "poses for every episode or for none: use a map "
+                f"{'with' if has else 'without'} tf, or another output"
+            )
 
     def write(self, result: RecordingResult) -> None:
         from geohat_data.store.writer import EpisodeWriter
@@ -304,6 +323,7 @@ class _Sink:
                 task=self.task,
                 source=SOURCE_NAME,
                 attrs={"conversion": {SOURCE_NAME: bag_map.spec}},
+                camera_poses=bag_map.camera_poses,
             )
             report.store_created = True
         written = 0

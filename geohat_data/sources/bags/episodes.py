@@ -1,6 +1,7 @@
 """A read recording -> its Episodes: the grid's kept steps split into segments at long gaps
 (or rejected, per `gap_policy`), one Episode per segment with PointMaps from the chosen depth
-frames, and the sync report (window, dropped steps, skews, gaps, per-stream clocks)."""
+frames (and, with TF, camera poses), and the sync report (window, dropped steps, skews, gaps,
+per-stream clocks, TF)."""
 
 from __future__ import annotations
 
@@ -39,19 +40,28 @@ def build_episodes(
     follow = grid.followers(spec, lowdim)
     state, state_report = grid.state_on_grid(spec, lowdim, g, follow)
     action, action_report = grid.actions_on_grid(rec.path, bag_map, lowdim, g, follow)
+    poses: dict[str, np.ndarray] = {}
+    tf_report: dict[str, Any] | None = None
+    tf_times: dict[str, np.ndarray] = {}
+    if bag_map.camera_poses:
+        poses, tf_report, tf_times = grid.camera_poses_on_grid(
+            rec.path, bag_map, streams, chosen, g
+        )
     n = len(bag_map.joint_names)
     assert state.shape[1] == 2 * n + 3 and action.shape[1] == n + 3
     g.require(
         "non-finite state or action",
         np.all(np.isfinite(state), axis=1) & np.all(np.isfinite(action), axis=1),
     )
-    parts, short, gaps = _segments(rec, bag_map, g, images, required)
+    parts, short, gaps = _segments(rec, bag_map, g, images, required, tf_times)
     sync = _sync_report(images, lowdim, chosen, g, parts, short, gaps)
     sync.update(actions=action_report, **state_report)
+    if tf_report is not None:
+        sync["tf"] = tf_report
     cameras_meta = _cameras_meta(images, infos)
     episodes = []
     for i, part in enumerate(parts):
-        cams = _cameras(rgb, depth, cam_k, part)
+        cams = _cameras(rgb, depth, cam_k, part, poses)
         meta = {
             "source": SOURCE_NAME,
             "source_file": str(rec.path),
@@ -70,6 +80,7 @@ def build_episodes(
             "topic_map": bag_map.name,
             "topics": {role: (v[0] if v else None) for role, v in streams.roles.items()},
             "cameras": cameras_meta,
+            **({"tf": _tf_meta(bag_map, tf_report)} if tf_report is not None else {}),
             "sync": {**sync, "segment_steps": int(part.size)},
         }
         ep = Episode(
@@ -98,13 +109,26 @@ def _cameras_meta(
     }
 
 
+def _tf_meta(bag_map: BagMap, tf_report: dict[str, Any]) -> dict[str, Any]:
+    """Where an episode's camera poses come from: frames, topics and each camera's chain."""
+    return {
+        "base_frame": tf_report["base_frame"],
+        "topics": tf_report["topics"],
+        "optical_frames": bag_map.optical_frames(),
+        "chains": {cam: c["chain"] for cam, c in tf_report["cameras"].items()},
+        "max_gap_s": bag_map.tf["max_gap_s"],
+    }
+
+
 def _cameras(
     rgb: dict[str, np.ndarray],
     depth: dict[str, np.ndarray],
     cam_k: dict[str, np.ndarray],
     part: np.ndarray,
+    poses: dict[str, np.ndarray],
 ) -> dict[str, CameraFrames]:
-    """Each camera's frames over the grid steps `part`, with PointMaps from its depth."""
+    """Each camera's frames over the grid steps `part`, with PointMaps from its depth and
+    its poses where the map has TF."""
     cams = {}
     for cam in CAMERA_NAMES:
         d = depth[cam][part]
@@ -120,6 +144,9 @@ def _cameras(
             pointmap=pm,
             pointmap_valid=valid,
             intrinsic_cv=cam_k[cam],
+            cam_pose_wrt_base=(
+                np.ascontiguousarray(poses[cam][part], dtype=np.float32) if poses else None
+            ),
         )
     return cams
 
@@ -130,13 +157,14 @@ def _segments(
     g: Grid,
     images: dict[str, ImageStream],
     required: list[LowDim],
+    tf_times: dict[str, np.ndarray],
 ) -> tuple[list[np.ndarray], list[np.ndarray], dict[str, Any]]:
     """(pieces kept, pieces too short, stream gaps): kept steps split at long gaps."""
     spec = bag_map.spec
     max_gap_ns = int(bag_map.t("max_gap_s", 0.5) * NS)
     min_steps = int(spec["time"]["min_episode_steps"])
     parts = align.segments(g.times, g.keep, max_gap_ns)
-    gaps = _gaps(images, required, g.start_ns, g.end_ns, max_gap_ns)
+    gaps = _gaps(images, required, tf_times, g.start_ns, g.end_ns, max_gap_ns)
     if spec["time"]["gap_policy"] == "reject" and len(parts) > 1:
         where = "; ".join(
             f"{(g.times[a[-1]] - g.start_ns) / NS:.2f}..{(g.times[b[0]] - g.start_ns) / NS:.2f} s"
@@ -161,14 +189,17 @@ def _segments(
 def _gaps(
     images: dict[str, ImageStream],
     required: list[LowDim],
+    tf_times: dict[str, np.ndarray],
     start_ns: int,
     end_ns: int,
     max_gap_ns: int,
 ) -> dict[str, list[dict[str, float]]]:
-    """Per required stream, its intervals without messages longer than max_gap_ns."""
+    """Per required stream (and dynamic TF edge of the camera poses), its intervals without
+    messages longer than max_gap_ns."""
     out: dict[str, list[dict[str, float]]] = {}
     streams = [(st.topic, np.asarray(st.times)) for st in images.values()]
     streams += [(ld.topic, ld.times) for ld in required]
+    streams += list(tf_times.items())
     for topic, times in streams:
         gaps = align.find_gaps(times, start_ns, end_ns, max_gap_ns)
         if gaps:

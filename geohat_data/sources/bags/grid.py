@@ -1,7 +1,8 @@
 """A recording's streams on its 10 Hz time grid: the window every required stream covers, the
-chosen image per grid time, state (as-of the followers' arm and gripper, base state) and
-actions (commands as-of, the next state where stale, held base commands), dropping the steps
-that lack a required value. The rules themselves (as-of, nearest, held) are `align`'s."""
+chosen image per grid time, state (as-of the followers' arm and gripper, base state), actions
+(commands as-of, the next state where stale, held base commands) and, with TF, each camera's
+pose at its chosen frame's time, dropping the steps that lack a required value. The rules
+themselves (as-of, nearest, held) are `align`'s; TF lookups are `tf`'s."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from geohat_data.sources.bags import align
 from geohat_data.sources.bags.align import NS
 from geohat_data.sources.bags.images import ImageStream
 from geohat_data.sources.bags.reader import BagError
-from geohat_data.sources.bags.streams import LowDim
+from geohat_data.sources.bags.streams import LowDim, RecordingStreams
+from geohat_data.sources.bags.tf import TFError
 from geohat_data.sources.bags.topic_map import BagMap
 
 
@@ -250,3 +252,69 @@ def _base_actions(
         "source": "none (zeros): no base command topic in the bag",
         "clipped_values": 0,
     }
+
+
+def camera_poses_on_grid(
+    path: Path,
+    bag_map: BagMap,
+    streams: RecordingStreams,
+    chosen: dict[str, np.ndarray],
+    g: Grid,
+) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, np.ndarray]]:
+    """(camera -> (G, 4, 4) pose of its optical frame in the base frame at the time of the
+    colour frame each grid step took (identity where dropped), the TF report, "tf <edge>" ->
+    the times of each dynamic edge the poses use, for the gap report). The dynamic stamps go on
+    the recorder clock like the low-dimensional streams' (call after `time_lowdim`). A step
+    without a pose is dropped; a frame missing from the TF tree, frames not connected, or a
+    camera without a pose at any step is a BagError naming the frames."""
+    tf, records = bag_map.tf, streams.tf
+    assert tf is not None and records is not None
+    where = "/".join(topic for topic, _, _ in streams.tf_topics)
+    lowdim_fits = [ld.fit for ld in streams.lowdim.values() if ld.fit is not None]
+    try:
+        buf, clocks = records.buffer(
+            use_header_stamps=bag_map.use_header_stamps,
+            max_clock_offset_ns=bag_map.max_clock_offset_ns,
+            max_jump_ns=bag_map.max_stamp_jump_ns,
+            reference_latency_ns=align.reference_latency(lowdim_fits),
+            max_gap_s=float(tf["max_gap_s"]),
+            origin_ns=streams.start_ns,
+        )
+    except TFError as exc:
+        raise BagError(path, str(exc), where) from exc
+    base = tf["base_frame"]
+    poses: dict[str, np.ndarray] = {}
+    cameras: dict[str, Any] = {}
+    used: dict[str, np.ndarray] = {}
+    for cam, frame in bag_map.optical_frames().items():
+        try:
+            chain = buf.chain(base, frame)
+        except TFError as exc:
+            raise BagError(path, f"no pose of the {cam} camera: {exc}", where) from exc
+        want = g.keep.copy()
+        mats = np.broadcast_to(np.eye(4), (len(g.times), 4, 4)).copy()
+        found = np.zeros(len(g.times), dtype=bool)
+        m, ok, why = buf.try_lookup(base, frame, chosen[f"{cam}.color"][want])
+        mats[want], found[want] = m, ok
+        if want.any() and not ok.any():
+            raise BagError(
+                path, f"no grid step has a {cam} camera pose ({base} -> {frame}): {why}", where
+            )
+        g.require(f"no {cam} camera pose from TF ({base} -> {frame})", found)
+        poses[cam] = mats
+        cameras[cam] = {
+            "frame": frame,
+            "chain": [e.label + ("" if fwd else " (inverted)") for e, fwd in chain],
+            "missing_steps": int(want.sum() - ok.sum()),
+            "first_missing": why,
+        }
+        used.update({f"tf {e.label}": e.times_ns for e, _ in chain if not e.static})
+    report = {
+        "base_frame": base,
+        "topics": [topic for topic, _, _ in streams.tf_topics],
+        "messages": records.messages,
+        "cameras": cameras,
+        "edges": buf.describe(),
+        "clocks": clocks,
+    }
+    return poses, report, used

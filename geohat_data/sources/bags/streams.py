@@ -3,7 +3,7 @@
 Low-dimensional topics (arm joints, gripper, base twist) are kept whole as values in the map's
 joint order, then timed on the recorder clock (`time_lowdim`); camera infos are parsed only
 when their body changes; image messages go to `images.ImageStreams`, which keeps only the
-frames the grid needs."""
+frames the grid needs; TF messages (a map with a tf section) go to `tf.TFRecords`."""
 
 from __future__ import annotations
 
@@ -29,12 +29,14 @@ from geohat_data.sources.bags.reader import (
     iter_raw,
     topic_table,
 )
+from geohat_data.sources.bags.tf import TFRecords
 from geohat_data.sources.bags.topic_map import (
     ARRAY_TYPES,
     SCALAR_TYPES,
     BagMap,
     Roles,
     resolve_roles,
+    resolve_tf,
 )
 
 
@@ -67,6 +69,9 @@ class RecordingStreams:
     lowdim: dict[str, LowDim]
     infos: dict[str, list[tuple[int, CameraInfo]]]  # camera -> (bag time, distinct infos)
     info_topics: dict[str, str]
+    tf: TFRecords | None = None  # the map has a tf section
+    tf_topics: list[tuple[str, str, bool]] = field(default_factory=list)  # (topic, type, static)
+    start_ns: int = 0  # the recording's first bag time
 
 
 # ------------------------------------------------------------------------------ extractors
@@ -182,6 +187,7 @@ def read_streams(reader: Any, rec: Recording, bag_map: BagMap) -> RecordingStrea
     once; image streams come back finished (every chosen frame decoded)."""
     table = topic_table(reader)
     roles = resolve_roles(table, bag_map, rec.path)
+    tf_topics = resolve_tf(table, bag_map, rec.path)
     ros1 = is_ros1(reader)
 
     def deserialize(raw: bytes, topic: str, msgtype: str) -> Any:
@@ -211,6 +217,11 @@ def read_streams(reader: Any, rec: Recording, bag_map: BagMap) -> RecordingStrea
             target = LowDim(topic, msgtype, hdr)
             lowdim[role] = target
         by_topic.setdefault(topic, []).append((role, target))
+    tf = TFRecords() if bag_map.camera_poses else None
+    tf_types = {}
+    for topic, msgtype, static in tf_topics:
+        by_topic.setdefault(topic, []).append(("tf.static" if static else "tf.dynamic", tf))
+        tf_types[topic] = msgtype
     extract = _extractors(roles, bag_map)
     counts: dict[str, int] = {}
     info_body: dict[str, bytes] = {}
@@ -220,6 +231,11 @@ def read_streams(reader: Any, rec: Recording, bag_map: BagMap) -> RecordingStrea
         for role, target in by_topic[topic]:
             if isinstance(target, ImageStream):
                 images.message(target, raw, bag_ns, ros1)
+            elif isinstance(target, TFRecords):
+                msg = parse_lowdim(raw, tf_types[topic], ros1)
+                if msg is None:
+                    msg = deserialize(raw, topic, tf_types[topic])
+                target.message(msg, bag_ns, static=role == "tf.static")
             elif isinstance(target, str):
                 # Camera info repeats at the frame rate; only the header changes, so
                 # only a message whose body differs from the previous one is parsed.
@@ -235,7 +251,9 @@ def read_streams(reader: Any, rec: Recording, bag_map: BagMap) -> RecordingStrea
                 _lowdim_message(target, role, msg, bag_ns, extract[role])
     check_counts(rec, {t: table[t][1] for t in by_topic}, counts)
     images.finish()
-    return RecordingStreams(roles, images, lowdim, infos, info_topics)
+    return RecordingStreams(
+        roles, images, lowdim, infos, info_topics, tf, tf_topics, int(reader.start_time)
+    )
 
 
 def time_lowdim(path: Path, bag_map: BagMap, lowdim: dict[str, LowDim]) -> None:

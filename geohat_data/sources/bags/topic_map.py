@@ -1,5 +1,6 @@
 """The declarative topic map (`pipelines/real/*.yaml`, schema `bag_map`): loading and validating
-it, and resolving its roles (cameras, arm, gripper, base) to the topics one bag records."""
+it, and resolving its roles (cameras, arm, gripper, base, optional TF) to the topics one bag
+records."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from geohat_data.episode import CAMERA_NAMES
 from geohat_data.sources.bags.align import NS
 from geohat_data.sources.bags.decode import IMAGE_TYPES
 from geohat_data.sources.bags.reader import BagError, resolve_topic
+from geohat_data.sources.bags.tf import TF_TYPES
 
 DEFAULT_MAP = "airbot_woosh"
 MAP_SCHEMA = "bag_map"
@@ -35,6 +37,8 @@ TIME_DEFAULTS = {
     "gap_policy": "split",
     "min_episode_steps": 10,
 }
+
+TF_DEFAULTS = {"topics": ["/tf"], "static_topics": ["/tf_static"], "max_gap_s": 0.1}
 
 # role -> (topic, message type), or None for an optional role the bag does not record
 Roles = dict[str, tuple[str, str] | None]
@@ -81,6 +85,20 @@ class BagMap:
     def t(self, key: str, default: float) -> float:
         return float(self.spec.get("time", {}).get(key, default))
 
+    @property
+    def tf(self) -> dict[str, Any] | None:
+        """The map's tf section with its defaults, or None: no camera poses."""
+        return self.spec.get("tf")
+
+    @property
+    def camera_poses(self) -> bool:
+        """Whether the dataset stores camera poses (from TF)."""
+        return self.tf is not None
+
+    def optical_frames(self) -> dict[str, str]:
+        """camera -> its colour optical frame (the map has a tf section)."""
+        return {cam: str(self.spec["cameras"][cam]["optical_frame"]) for cam in CAMERA_NAMES}
+
     def camera_sizes(self) -> dict[str, dict[str, Any]]:
         h, w = self.image_size
         return {cam: {"height": h, "width": w} for cam in CAMERA_NAMES}
@@ -103,6 +121,9 @@ def load_bag_map(config: str | Path | dict[str, Any] | None = None) -> BagMap:
         source = str(path)
         spec = load_file(path, MAP_SCHEMA)
     spec = {**spec, "time": {**TIME_DEFAULTS, **spec.get("time", {})}}
+    if spec.get("tf") is not None:
+        spec["tf"] = {**TF_DEFAULTS, **spec["tf"]}
+        _check_tf(spec, source)
     try:
         embodiment = Embodiment.load(spec["embodiment"])
     except ConfigError as exc:
@@ -125,6 +146,59 @@ def load_bag_map(config: str | Path | dict[str, Any] | None = None) -> BagMap:
         if g and g["range"][0] == g["range"][1]:
             raise ConfigError(f"{source}: at gripper/{part}/range: closed and open are equal")
     return BagMap(spec=spec, path=source, embodiment=embodiment)
+
+
+def _check_tf(spec: dict[str, Any], source: str) -> None:
+    """With a tf section every camera names its optical frame, and no topic is both static
+    and dynamic."""
+    for cam in CAMERA_NAMES:
+        if not spec["cameras"][cam].get("optical_frame"):
+            raise ConfigError(
+                f"{source}: at cameras/{cam}/optical_frame: required with the tf section (the "
+                f"TF frame of the {cam} colour image with OpenCV axes, e.g. "
+                f"{cam}_camera_color_optical_frame)"
+            )
+    both = sorted(set(spec["tf"]["topics"]) & set(spec["tf"]["static_topics"]))
+    if both:
+        raise ConfigError(f"{source}: at tf: {both} listed in both topics and static_topics")
+    if not spec["tf"]["topics"] and not spec["tf"]["static_topics"]:
+        raise ConfigError(f"{source}: at tf: no topics and no static_topics")
+
+
+def resolve_tf(
+    table: dict[str, tuple[str | None, int]], bag_map: BagMap, path: Path
+) -> list[tuple[str, str, bool]]:
+    """(topic, message type, static) of every TF topic of the map the bag records with
+    messages; [] for a map without tf. A map with tf and a bag with none of its topics, or a
+    topic of another type, is a BagError."""
+    tf = bag_map.tf
+    if tf is None:
+        return []
+    found = []
+    for static, topics in ((False, tf["topics"]), (True, tf["static_topics"])):
+        for topic in topics:
+            if topic not in table or table[topic][1] == 0:
+                continue
+            msgtype = table[topic][0]
+            if msgtype not in TF_TYPES:
+                raise BagError(
+                    path,
+                    f"message type {msgtype} is not supported for TF (expected one of "
+                    f"{list(TF_TYPES)})",
+                    topic,
+                )
+            found.append((topic, str(msgtype), static))
+    if not found:
+        names = [*tf["topics"], *tf["static_topics"]]
+        raise BagError(
+            path,
+            f"missing (tf); the map asks for camera poses from TF but none of {names} is "
+            f"recorded with messages. The bag has: {sorted(table)}. A dataset holds camera "
+            "poses for every episode or for none: convert bags without TF with a map without "
+            "the tf section, into another dataset",
+            "/".join(names),
+        )
+    return found
 
 
 def _wanted(spec: dict[str, Any]) -> dict[str, tuple[Any, bool, tuple[str, ...]]]:
