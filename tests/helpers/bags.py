@@ -4,7 +4,8 @@ A recording holds what the AIRBOT Play + Woosh platform publishes: two RealSense
 aligned depth, camera info) at 30 FPS with stamp jitter, transport latency, dropped frames, a
 capture-phase offset and optionally a foreign header clock on the wrist camera; follower joint
 states at 150 Hz (names in a shuffled order); leader commands; a separate gripper topic; bursty
-`cmd_vel` Twists; odometry. Formats: ROS1 `.bag` (optionally lz4/bz2 chunks, optionally split),
+`cmd_vel` Twists; odometry; optionally TF (`tf=True`: a static head camera chain on
+/tf_static, a moving arm link on /tf that carries the wrist camera). Formats: ROS1 `.bag` (optionally lz4/bz2 chunks, optionally split),
 ROS2 sqlite3 and ROS2 mcap (zstd per message or per file; MCAP also zstd or lz4 chunks).
 
 Image content encodes the truth: red = frame index (mod 256), green = camera id, blue = a
@@ -37,6 +38,8 @@ ROS1_TOPICS = {
     "gripper_command": "/airbot_play/gripper/set_position",
     "cmd_vel": "/cmd_vel",
     "odom": "/odom",
+    "tf": "/tf",
+    "tf_static": "/tf_static",
 }
 # realsense-ros 4.x (ROS2) puts the camera under <namespace>/<name>.
 ROS2_TOPICS = {
@@ -98,6 +101,12 @@ class BagSpec:
     compression: str | None = None
     split_parts: int = 1  # ROS1 only: parts named <stem>_<timestamp>_<i>.bag
     noise: bool = False  # sensor noise on colour (realistic compression in benchmarks)
+    tf: bool = False  # record /tf and /tf_static (`static_transforms`, `arm_transform`)
+    tf_hz: float = 50.0
+    # the head chain published child -> parent (inverted): the head optical frame is the root,
+    # so odom -> base_link (which would give base_link two parents) is left out
+    tf_reversed: bool = False
+    tf_gap_s: tuple[float, float] | None = None  # (start, duration): /tf silent
     seed: int = 0
 
 
@@ -158,6 +167,43 @@ def twist_command(spec: BagSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.array(times, dtype=np.float64), np.array(values, dtype=np.float64).reshape(-1, 2)
 
 
+# TF of the recording (`BagSpec.tf`): transforms as (parent, child, xyz, quaternion x, y, z, w).
+TF_BASE = "base_link"
+TF_OPTICAL = {cam: f"{cam}_camera_color_optical_frame" for cam in CAMERAS}
+# a camera link (x forward, z up) -> its optical frame (z forward, x right, y down)
+OPTICAL_XYZW = (-0.5, 0.5, -0.5, 0.5)
+
+
+def static_transforms() -> list[tuple[str, str, tuple[float, ...], tuple[float, ...]]]:
+    """The head camera on a fixed mast looking 0.5 rad down; the wrist camera on arm_link6."""
+    s, c = np.sin(0.25), np.cos(0.25)
+    return [
+        (TF_BASE, "head_camera_link", (0.12, 0.0, 1.25), (0.0, s, 0.0, c)),
+        ("head_camera_link", TF_OPTICAL["head"], (0.0, 0.015, 0.0), OPTICAL_XYZW),
+        ("arm_link6", "wrist_camera_link", (0.05, 0.0, 0.03), (0.0, -s, 0.0, c)),
+        ("wrist_camera_link", TF_OPTICAL["wrist"], (0.0, 0.015, 0.0), OPTICAL_XYZW),
+    ]
+
+
+def arm_transform(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz (N, 3), quaternion x, y, z, w (N, 4)) of arm_link6 in base_link at t_s (s since
+    the start): ~0.5 m/s and up to 1.6 rad/s, so a few ms of timing error shows."""
+    t = np.asarray(t_s, dtype=np.float64)
+    xyz = np.stack([0.4 + 0.2 * np.sin(2.0 * t), 0.1 * np.cos(1.5 * t), 0.8 + 0.1 * t], -1)
+    yaw, pitch = 0.8 * np.sin(2.0 * t), 0.3 * t  # q = Rz(yaw) * Ry(pitch)
+    cz, sz, cy, sy = np.cos(yaw / 2), np.sin(yaw / 2), np.cos(pitch / 2), np.sin(pitch / 2)
+    xyzw = np.stack([-sz * sy, cz * sy, sz * cy, cz * cy], -1)
+    return xyz, xyzw
+
+
+def odom_transform(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """base_link in odom: the base drives forward and turns (a frame above base_link)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    xyz = np.stack([0.1 * t, 0.0 * t, 0.0 * t], -1)
+    xyzw = np.stack([0.0 * t, 0.0 * t, np.sin(0.05 * t), np.cos(0.05 * t)], -1)
+    return xyz, xyzw
+
+
 # ------------------------------------------------------------------------------ images
 class _Frames:
     """Colour and depth content at the source resolution (rays cached)."""
@@ -202,6 +248,14 @@ class _Out:
         self.spec = spec
         self.ros1 = spec.fmt == "ros1"
         self.ts = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
+        if "tf2_msgs/msg/TFMessage" not in self.ts.types:  # not in rosbags' ROS1 store
+            from rosbags.typesys import get_types_from_msg
+
+            self.ts.register(
+                get_types_from_msg(
+                    "geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"
+                )
+            )
         self.path = path
         self.parts: list[Any] = []
         self.conns: list[dict[str, Any]] = []
@@ -623,6 +677,9 @@ def write_bag(path: str | Path, spec: BagSpec | None = None, **overrides: Any) -
     msgtypes[topics["odom"]] = odom
     add("odom", stamps, stamps + 500_000, make_odom, executed)
 
+    if spec.tf:
+        _add_tf(out, spec, rng, start, add, msgtypes, topics)
+
     used = sorted({(tp, msgtypes[tp]) for _, _, tp, _ in events})
     out.open(used)
     events.sort(key=lambda e: (e[0], e[1]))
@@ -635,6 +692,73 @@ def write_bag(path: str | Path, spec: BagSpec | None = None, **overrides: Any) -
     if out.ros1 and spec.split_parts > 1:
         truth.path = out.part_paths[0]
     return truth
+
+
+def _tf_message(out: _Out, stamp_ns: int, transforms: list[tuple[str, str, Any, Any]]) -> bytes:
+    ts = out.ts.types
+    msgs = [
+        ts["geometry_msgs/msg/TransformStamped"](
+            header=out.header(stamp_ns, parent),
+            child_frame_id=child,
+            transform=ts["geometry_msgs/msg/Transform"](
+                translation=ts["geometry_msgs/msg/Vector3"](*map(float, xyz)),
+                rotation=ts["geometry_msgs/msg/Quaternion"](*map(float, xyzw)),
+            ),
+        )
+        for parent, child, xyz, xyzw in transforms
+    ]
+    return out.serialize(ts["tf2_msgs/msg/TFMessage"](transforms=msgs), "tf2_msgs/msg/TFMessage")
+
+
+def _inverse(xyz: Any, xyzw: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse transform (xyz, quaternion x, y, z, w)."""
+    from scipy.spatial.transform import Rotation
+
+    r_inv = Rotation.from_quat(xyzw).inv()
+    return -r_inv.apply(xyz), r_inv.as_quat()
+
+
+def _add_tf(
+    out: _Out,
+    spec: BagSpec,
+    rng: np.random.Generator,
+    start: int,
+    add: Callable[..., None],
+    msgtypes: dict[str, str],
+    topics: dict[str, str],
+) -> None:
+    """/tf_static once at the start (latched), /tf at tf_hz: odom -> base_link and base_link ->
+    arm_link6 in one message per tick (as robot_state_publisher does)."""
+    statics = static_transforms()
+    if spec.tf_reversed:
+        statics = [
+            (child, parent, *_inverse(xyz, xyzw))
+            if parent in (TF_BASE, "head_camera_link")
+            else (parent, child, xyz, xyzw)
+            for parent, child, xyz, xyzw in statics
+        ]
+    tf_type = "tf2_msgs/msg/TFMessage"
+    msgtypes[topics["tf_static"]] = msgtypes[topics["tf"]] = tf_type
+    add(
+        "tf_static",
+        np.array([start], np.int64),
+        np.array([start + 1_000_000], np.int64),
+        lambda i, st: _tf_message(out, st, statics),
+    )
+    t = _times(rng, spec.duration_s, spec.tf_hz, 0.0)
+    if spec.tf_gap_s is not None:
+        g0, gd = spec.tf_gap_s
+        t = t[~((t >= g0) & (t < g0 + gd))]
+    arm_xyz, arm_q = arm_transform(t)
+    odom_xyz, odom_q = odom_transform(t)
+
+    def make_tf(i: int, st: int) -> bytes:
+        odom = [] if spec.tf_reversed else [("odom", TF_BASE, odom_xyz[i], odom_q[i])]
+        return _tf_message(out, st, [*odom, (TF_BASE, "arm_link6", arm_xyz[i], arm_q[i])])
+
+    stamps = start + np.round(t * NS).astype(np.int64)
+    bags = stamps + rng.integers(500_000, 2_000_000, len(t))
+    add("tf", stamps, bags, make_tf, np.concatenate([arm_xyz, arm_q], axis=1))
 
 
 def truncate(path: Path, keep_fraction: float = 0.6) -> Path:
