@@ -382,3 +382,19 @@ def test_the_shipped_map_s_commented_tf_section_is_valid() -> None:
     bag_map = load_bag_map(yaml.safe_load(enabled))
     assert bag_map.tf is not None and bag_map.tf["base_frame"] == "base_link"
     assert bag_map.optical_frames() == TF_OPTICAL
+
+
+def test_inspect_bag_lists_the_tf_frames(tf_bags: dict[str, Any]) -> None:
+    from geohat_data.sources.bags import format_inspect, inspect_recording
+
+    info = inspect_recording(find_recordings([tf_bags["truths"]["ros1"].path])[0][0])
+    edges = {(e["parent"], e["child"]): e for e in info["tf"]}
+    assert {k for k, e in edges.items() if e["static"]} == {
+        (p, c) for p, c, _, _ in static_transforms()
+    }
+    arm = edges[("base_link", "arm_link6")]
+    assert not arm["static"] and arm["topic"] == "/tf" and arm["messages"] == 80
+    assert arm["rate_hz"] == pytest.approx(50.0)
+    text = format_inspect(info)
+    assert "base_link -> arm_link6  (/tf, dynamic, 50.0 Hz, 80 stamps" in text
+    assert "base_link -> head_camera_link  (/tf_static, static)" in text

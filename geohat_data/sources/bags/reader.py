@@ -904,8 +904,15 @@ def inspect_recording(recording: Recording, *, gap_s: float | None = None) -> di
     `gap_s`, default max(0.1 s, 5 median periods); a topic published in bursts (a teleoperation
     `cmd_vel`) or with a gap has several bursts. Rate, jitter and missing messages are
     measured within bursts: a silence is not counted as missing messages. Times are header
-    stamps where the type has a header and they are non-zero, else bag time.
+    stamps where the type has a header and they are non-zero, else bag time. TF topics also
+    give their frames (`tf`: parent -> child, static or dynamic, rate), to write a map's tf
+    section.
     """
+    from geohat_data.sources.bags.lowdim import parse_lowdim
+    from geohat_data.sources.bags.tf import TF_TYPES, TFRecords
+
+    tf = TFRecords()
+    tf_topics: dict[str, set[tuple[str, str]]] = defaultdict(set)
     with open_reader(recording) as reader:
         table = topic_table(reader)
         ros1 = is_ros1(reader)
@@ -914,6 +921,12 @@ def inspect_recording(recording: Recording, *, gap_s: float | None = None) -> di
         stamps: dict[str, list[int]] = defaultdict(list)
         for topic, bag_ns, raw in iter_raw(reader, recording, list(table)):
             bag_times[topic].append(bag_ns)
+            msgtype = table[topic][0]
+            if msgtype in TF_TYPES:
+                msg = parse_lowdim(raw, msgtype, ros1) or reader.deserialize(raw, msgtype)
+                # a latched topic (/tf_static) holds static transforms
+                tf.message(msg, bag_ns, static=topic.endswith("_static"))
+                tf_topics[topic].update(_edge_names(msg))
             if headered.get(topic):
                 try:
                     stamps[topic].append(stamp_from_raw(raw, ros1))
@@ -976,7 +989,40 @@ def inspect_recording(recording: Recording, *, gap_s: float | None = None) -> di
         "start_time_ns": start_ns,
         "duration_s": round(max(0, end_ns - start_ns) / NS, 3),
         "topics": topics,
+        "tf": _tf_frames(tf, tf_topics, start_ns),
     }
+
+
+def _edge_names(msg: Any) -> set[tuple[str, str]]:
+    from geohat_data.sources.bags.tf import frame_name
+
+    return {(frame_name(t.header.frame_id), frame_name(t.child_frame_id)) for t in msg.transforms}
+
+
+def _tf_frames(tf: Any, tf_topics: dict[str, set[tuple[str, str]]], start_ns: int) -> list[dict]:
+    """Every TF edge of the recording: parent, child, topic, static, messages, rate (header
+    stamps), first and last stamp (s from the start)."""
+    out = []
+    for topic, edges in sorted(tf_topics.items()):
+        for parent, child in sorted(edges):
+            row: dict[str, Any] = {"parent": parent, "child": child, "topic": topic}
+            s = tf.dynamic.get((parent, child))
+            if (parent, child) in tf.static or s is None:
+                out.append({**row, "static": True})
+                continue
+            t = np.sort(np.asarray(s.stamps, dtype=np.int64))
+            period = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+            out.append(
+                {
+                    **row,
+                    "static": False,
+                    "messages": int(t.size),
+                    "rate_hz": round(NS / period, 3) if period > 0 else None,
+                    "first_s": round((int(t[0]) - start_ns) / NS, 3),
+                    "last_s": round((int(t[-1]) - start_ns) / NS, 3),
+                }
+            )
+    return out
 
 
 def format_inspect(info: dict[str, Any]) -> str:
@@ -1008,6 +1054,16 @@ def format_inspect(info: dict[str, Any]) -> str:
             f"{f'{rate:.2f}' if rate else '-':>8} {_or_dash(t.get('jitter_ms')):>9} "
             f"{_or_dash(t.get('missing_estimate')):>7} {t['time_source']:>6}  {gap_text}"
         )
+    if info.get("tf"):
+        lines.append("  TF frames (parent -> child):")
+        for e in info["tf"]:
+            what = (
+                "static"
+                if e["static"]
+                else f"dynamic, {_or_dash(e['rate_hz'])} Hz, {e['messages']} stamps "
+                f"{e['first_s']}..{e['last_s']} s"
+            )
+            lines.append(f"    {e['parent']} -> {e['child']}  ({e['topic']}, {what})")
     return "\n".join(lines)
 
 
