@@ -429,7 +429,11 @@ def test_streaming_reads_one_trajectory_at_a_time(
             for c in ("fetch_head", "fetch_hand")
             for k in ("rgb", "depth")
         ),
-        *(f"obs/sensor_param/{c}/intrinsic_cv" for c in ("fetch_head", "fetch_hand")),
+        *(
+            f"obs/sensor_param/{c}/{k}"
+            for c in ("fetch_head", "fetch_hand")
+            for k in ("intrinsic_cv", "extrinsic_cv")  # extrinsics: the camera poses
+        ),
     }
     assert {name.split("/", 2)[2] for name, _ in reads} == wanted
     for name, args in reads:

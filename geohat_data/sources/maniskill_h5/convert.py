@@ -135,11 +135,17 @@ class H5EpisodeStream:
         """The configured embodiment with this stream's state names (extras appended)."""
         return self.embodiment.with_state_names(self.state_names)
 
+    def is_done(self, key: str) -> bool:
+        """Whether trajectory `key` is skipped as already converted (and count it so)."""
+        if key not in self._skip:
+            return False
+        self.report.record_skip(key, "existing", "already converted into the store")
+        return True
+
     def trajectories(self) -> Iterator[tuple[str, Episode | None]]:
         """(key, Episode or None) for every trajectory in file order; None where skipped."""
         for key in self.trajectory_keys:
-            if key in self._skip:
-                self.report.record_skip(key, "existing", "already converted into the store")
+            if self.is_done(key):
                 yield key, None
                 continue
             episode = self.read(key)
@@ -258,7 +264,7 @@ def convert_h5(
             }
             stream.skip(done)
             episodes = (
-                _trajectories_on_ray(stream, done, ray, block_trajectories)
+                _trajectories_on_ray(stream, ray, block_trajectories)
                 if ray is not None
                 else stream.trajectories()
             )
@@ -284,7 +290,7 @@ def convert_h5(
 
 
 def _trajectories_on_ray(
-    stream: H5EpisodeStream, done: Collection[str], ray: Any, block: int
+    stream: H5EpisodeStream, ray: Any, block: int
 ) -> Iterator[tuple[str, Episode | None]]:
     """stream.trajectories(), read and built by Ray tasks of `block` trajectories each, in order;
     the blocks' reports are counted into `stream.report`."""
@@ -292,8 +298,7 @@ def _trajectories_on_ray(
 
     todo = []
     for key in stream.trajectory_keys:
-        if key in done:
-            stream.report.record_skip(key, "existing", "already converted into the store")
+        if stream.is_done(key):
             yield key, None
         else:
             todo.append(key)
