@@ -235,8 +235,12 @@ def test_resume_refuses_stores_whose_statistics_changed(store: Path, tmp_path: P
     common = {"batch_size": 8, "num_workers": 0, "progress": False, "overrides": FAST}
     train(copy, CONFIG, tmp_path / "run", max_steps=2, **common)
     embodiment = open_store(copy).embodiment
+    extra = synthetic_episode(embodiment, 20, seed=7)
+    if open_store(copy).has_camera_poses:  # a collected store records the camera poses
+        for frames in extra.cameras.values():
+            frames.cam_pose_wrt_base = np.repeat(np.eye(4, dtype=np.float32)[None], 20, axis=0)
     with EpisodeWriter(copy) as writer:  # an episode appended: the normalization moves
-        writer.append(synthetic_episode(embodiment, 20, seed=7))
+        writer.append(extra)
     with pytest.raises(ConfigError, match="normalizers: the stores' statistics differ"):
         train(copy, CONFIG, tmp_path / "run", max_steps=4, **common)
 
