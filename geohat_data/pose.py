@@ -97,6 +97,42 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions w, x, y, z (w >= 0).
+
+    The largest of the four diagonal combinations picks the formula, so no branch divides by a
+    small number (Shepperd's method)."""
+    r = np.asarray(r, dtype=np.float64)
+    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
+    cand = np.stack(
+        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22],
+        axis=-1,
+    )
+    pick = np.argmax(cand, axis=-1)
+    s = np.sqrt(np.maximum(np.take_along_axis(cand, pick[..., None], -1)[..., 0], 1e-300)) * 2
+    d21, d02, d10 = (
+        r[..., 2, 1] - r[..., 1, 2],
+        r[..., 0, 2] - r[..., 2, 0],
+        r[..., 1, 0] - r[..., 0, 1],
+    )
+    s21, s02, s10 = (
+        r[..., 2, 1] + r[..., 1, 2],
+        r[..., 0, 2] + r[..., 2, 0],
+        r[..., 1, 0] + r[..., 0, 1],
+    )
+    q = np.select(
+        [c[..., None] for c in (pick == 0, pick == 1, pick == 2, pick == 3)],
+        [
+            np.stack([s / 4, d21 / s, d02 / s, d10 / s], -1),
+            np.stack([d21 / s, s / 4, s10 / s, s02 / s], -1),
+            np.stack([d02 / s, s10 / s, s / 4, s21 / s], -1),
+            np.stack([d10 / s, s02 / s, s21 / s, s / 4], -1),
+        ],
+    )
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
+
+
 def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
     """(..., 4, 4) homogeneous transforms of poses (..., 7)."""
     t = np.zeros((*pose.shape[:-1], 4, 4))

@@ -24,8 +24,11 @@ from mcap.reader import make_reader  # noqa: E402
 
 from geohat_data.cli import main  # noqa: E402
 from geohat_data.export import ExportError, export_store  # noqa: E402
-from geohat_data.export.mcap import matrix_to_quat  # noqa: E402
-from geohat_data.pose import quat_normalize, quat_to_matrix  # noqa: E402
+from geohat_data.pose import (  # noqa: E402
+    matrix_to_quat,  # noqa: E402
+    quat_normalize,
+    quat_to_matrix,
+)
 from geohat_data.splits import val_mask  # noqa: E402
 from geohat_data.store.reader import open_store  # noqa: E402
 from tests.helpers.small_store import LENGTHS, small_store  # noqa: E402
