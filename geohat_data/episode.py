@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from geohat_data.pose import rigid_transforms
+
 CAMERA_NAMES = ("head", "wrist")
 
 
@@ -97,10 +99,7 @@ class Episode:
                     )
                 if not np.all(np.isfinite(pose)):
                     raise ValueError(f"{name}/cam_pose_wrt_base has non-finite values")
-                r = pose[:, :3, :3].astype(np.float64)
-                ortho = np.abs(r @ np.swapaxes(r, 1, 2) - np.eye(3)).max(axis=(1, 2))
-                rigid = (ortho < 1e-4) & (np.linalg.det(r) > 0)
-                rigid &= np.abs(pose[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1) < 1e-6
+                rigid = rigid_transforms(pose)
                 if not rigid.all():
                     t_bad = int(np.argwhere(~rigid)[0, 0])
                     raise ValueError(

@@ -192,3 +192,13 @@ def camera_pose_wrt_base(extrinsic_cv: np.ndarray, base_pose_world: np.ndarray) 
     world_to_cam[..., 3, 3] = 1.0
     cam_to_world = np.linalg.inv(world_to_cam)
     return np.linalg.inv(np.asarray(base_pose_world, dtype=np.float64)) @ cam_to_world
+
+
+def rigid_transforms(pose: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+    """(T,) bool of (T, 4, 4) transforms: True where a step is rigid (finite, last row
+    (0, 0, 0, 1), a rotation block with |R R^T - I| <= tol and det > 0)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    r = pose[:, :3, :3]
+    ortho = np.abs(r @ np.swapaxes(r, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    last_row = np.abs(pose[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    return (ortho <= tol) & (np.linalg.det(r) > 0) & (last_row <= 1e-6)

@@ -260,6 +260,7 @@ class LeRobotSource:
             json.loads(geohat_path.read_text()) if geohat_path.is_file() else {}
         )
         self.episode_rows = self._read_episodes()
+        self._rows_by_index = {int(r["episode_index"]): r for r in self.episode_rows}
         self.tasks = self._read_tasks()
         meta_files = [info_path, *sorted(self.root.glob("meta/episodes/*/*.parquet"))]
         self.digest = _file_digest(meta_files)
@@ -533,10 +534,9 @@ class LeRobotSource:
         return indices
 
     def row(self, episode_index: int) -> dict[str, Any]:
-        for r in self.episode_rows:
-            if int(r["episode_index"]) == episode_index:
-                return r
-        raise LeRobotImportError(f"{self.root}: no episode {episode_index}")
+        if episode_index not in self._rows_by_index:
+            raise LeRobotImportError(f"{self.root}: no episode {episode_index}")
+        return self._rows_by_index[episode_index]
 
     def _data_table(self, row: dict[str, Any]) -> Any:
         rel = self.info["data_path"].format(

@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from geohat_data.config import key_path, schema_errors
+from geohat_data.pose import rigid_transforms
 from geohat_data.store.integrity import (
     BadChunk,
     CorruptChunkError,
@@ -240,14 +241,7 @@ def _check_poses(
     pose: np.ndarray, where: str, start: int, episode: int, report: ValidationReport
 ) -> None:
     """Rigid transforms: finite, last row (0, 0, 0, 1), a rotation block with R R^T = I, det 1."""
-    r = pose[:, :3, :3].astype(np.float64)
-    ortho = np.abs(r @ np.swapaxes(r, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    bad = (
-        ~np.isfinite(pose).all(axis=(1, 2))
-        | (np.abs(pose[:, 3] - np.array([0, 0, 0, 1])).max(axis=1) > 1e-6)
-        | (ortho > 1e-4)
-        | (np.linalg.det(r) < 0)
-    )
+    bad = ~rigid_transforms(pose)
     if bad.any():
         t = int(np.argwhere(bad)[0, 0])
         report.errors.append(
