@@ -175,6 +175,14 @@ def main() -> None:
         help="Override a key of the task's expert spec for the collection, e.g. "
         "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets).",
     )
+    ap.add_argument(
+        "--privileged-extra",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="Add a privileged term to the recorded state, e.g. obj_pose_wrt_base (an "
+        "ablation: it tells not seeing the object from not imitating the motion).",
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
@@ -187,6 +195,9 @@ def main() -> None:
     work = args.workdir
     work.mkdir(parents=True, exist_ok=True)
     task = get_task(args.task)
+    if args.privileged_extra:
+        extras = [*task.privileged_extras, *args.privileged_extra]
+        task = task.replace(state={"privileged_extras": extras})
     store = work / f"{task.name}.zarr"
     t = time.perf_counter()
     spec = rollout_spec_for_task(task)
@@ -221,6 +232,7 @@ def main() -> None:
         "sets": args.set,
         "action_noise": args.action_noise,
         "expert_set": args.expert_set,
+        "privileged_extras": list(task.privileged_extras),
         "expert_success_rate": expert_rate,
         "variants": {},
     }
@@ -233,7 +245,7 @@ def main() -> None:
         t = time.perf_counter()
         ev = evaluate(
             out["checkpoint"],
-            task.name,
+            task,
             episodes=args.episodes,
             runs=args.runs,
             workers=args.workers,

@@ -27,6 +27,7 @@ import mmap
 import multiprocessing as mp
 import os
 import select
+import signal
 import struct
 import tempfile
 import threading
@@ -233,6 +234,10 @@ _RESULT = struct.Struct("<q")  # seq; then an error traceback (utf-8), empty whe
 
 
 def _worker_loop(dataset: Any, ring: BatchRing, conn: Any) -> None:
+    # A forked worker inherits the parent's Python signal handlers. Lightning's SIGTERM handler
+    # only records the signal, so a worker that kept it would survive multiprocessing's
+    # terminate() at exit and the parent would wait on it for ever.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         torch.set_num_threads(1)
         ring.populate()

@@ -6,6 +6,7 @@ import json
 import os
 import pickle
 import shutil
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -54,17 +55,19 @@ def emb() -> Embodiment:
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory: pytest.TempPathFactory, emb: Embodiment) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("stores")
-    small = Embodiment({
-        "name": "tiny_arm",
-        "control_hz": 10,
-        "state": {"names": [f"q{i}" for i in range(8)]},
-        "action": {
-            "dims": [{"name": f"j{i}", "kind": "delta"} for i in range(6)]
-            + [{"name": "gripper", "kind": "absolute"}]
-            + [{"name": "vx", "kind": "velocity"}, {"name": "wz", "kind": "velocity"}],
-            "subspaces": {"arm": list(range(7)), "base": [7, 8]},
-        },
-    })
+    small = Embodiment(
+        {
+            "name": "tiny_arm",
+            "control_hz": 10,
+            "state": {"names": [f"q{i}" for i in range(8)]},
+            "action": {
+                "dims": [{"name": f"j{i}", "kind": "delta"} for i in range(6)]
+                + [{"name": "gripper", "kind": "absolute"}]
+                + [{"name": "vx", "kind": "velocity"}, {"name": "wz", "kind": "velocity"}],
+                "subspaces": {"arm": list(range(7)), "base": [7, 8]},
+            },
+        }
+    )
     return {
         "a": _write(root / "a.zarr", emb, LENGTHS_A, 0),
         "b": _write(root / "b.zarr", emb, LENGTHS_B, 10),
@@ -75,8 +78,17 @@ def stores(tmp_path_factory: pytest.TempPathFactory, emb: Embodiment) -> dict[st
 @pytest.fixture(scope="module")
 def raw_a(stores: dict[str, Path]) -> dict[str, np.ndarray]:
     s = open_store(stores["a"])
-    out = {k: s.read(k) for k in ("state", "action", "head/rgb", "head/pointmap",
-                                   "head/pointmap_valid", "wrist/pointmap")}
+    out = {
+        k: s.read(k)
+        for k in (
+            "state",
+            "action",
+            "head/rgb",
+            "head/pointmap",
+            "head/pointmap_valid",
+            "wrist/pointmap",
+        )
+    }
     out["starts"], out["ends"] = s.episode_starts, s.episode_ends
     return out
 
@@ -88,7 +100,7 @@ def ds_all(stores: dict[str, Path]) -> GeoHATDataset:
 
 def _window(raw: dict[str, np.ndarray], ep: int, t: int) -> np.ndarray:
     s, e = raw["starts"][ep], raw["ends"][ep]
-    return raw["action"][s + t: min(s + t + H, e)]
+    return raw["action"][s + t : min(s + t + H, e)]
 
 
 def _assert_trees_equal(a: dict, b: dict) -> None:
@@ -106,7 +118,10 @@ def test_layout_and_windows_equal_raw(ds_all: GeoHATDataset, raw_a: dict) -> Non
     assert len(ds_all) == sum(LENGTHS_A) and ds_all.num_episodes == len(LENGTHS_A)
     b = ds_all.get_batch(np.arange(len(ds_all)))
     n_arm, n_base = len(ds_all.embodiment.arm_dims), len(ds_all.embodiment.base_dims)
-    assert b["rgb"]["head"].shape == (len(ds_all), 3, 126, 126) and b["rgb"]["head"].dtype == torch.uint8
+    assert (
+        b["rgb"]["head"].shape == (len(ds_all), 3, 126, 126)
+        and b["rgb"]["head"].dtype == torch.uint8
+    )
     assert b["pointmap"]["wrist"].shape == (len(ds_all), 126, 126, 3)
     assert b["pointmap_valid"]["head"].dtype == torch.bool
     assert b["action_arm"].shape == (len(ds_all), H, n_arm) and n_arm == 11
@@ -125,14 +140,19 @@ def test_layout_and_windows_equal_raw(ds_all: GeoHATDataset, raw_a: dict) -> Non
         np.testing.assert_allclose(state[i], raw_a["state"][g], atol=2e-6)
         # val/all default: centre crop 128 -> 126 at (1, 1)
         np.testing.assert_array_equal(
-            b["rgb"]["head"][i].numpy(), raw_a["head/rgb"][g, 1:127, 1:127].transpose(2, 0, 1))
-        np.testing.assert_array_equal(b["pointmap"]["head"][i].numpy(),
-                                      raw_a["head/pointmap"][g, 1:127, 1:127])
-        np.testing.assert_array_equal(b["pointmap_valid"]["head"][i].numpy(),
-                                      raw_a["head/pointmap_valid"][g, 1:127, 1:127])
+            b["rgb"]["head"][i].numpy(), raw_a["head/rgb"][g, 1:127, 1:127].transpose(2, 0, 1)
+        )
+        np.testing.assert_array_equal(
+            b["pointmap"]["head"][i].numpy(), raw_a["head/pointmap"][g, 1:127, 1:127]
+        )
+        np.testing.assert_array_equal(
+            b["pointmap_valid"]["head"][i].numpy(), raw_a["head/pointmap_valid"][g, 1:127, 1:127]
+        )
 
 
-def test_padding_semantics_in_raw_space(ds_all: GeoHATDataset, raw_a: dict, emb: Embodiment) -> None:
+def test_padding_semantics_in_raw_space(
+    ds_all: GeoHATDataset, raw_a: dict, emb: Embodiment
+) -> None:
     idx = np.arange(len(ds_all))
     b = ds_all.get_batch(idx)
     pad = b["is_pad"].numpy()
@@ -209,11 +229,19 @@ def test_split_by_episode(stores: dict) -> None:
     assert len(va_eps) == round(0.3 * len(LENGTHS_A))
     # every window of an episode is on that episode's side: none is split across
     assert set(tr.get_batch(np.arange(len(tr)))["episode"].tolist()) == tr_eps
-    assert len(tr) == sum(LENGTHS_A[e] for e in tr_eps) and len(va) == sum(LENGTHS_A[e] for e in va_eps)
+    assert len(tr) == sum(LENGTHS_A[e] for e in tr_eps) and len(va) == sum(
+        LENGTHS_A[e] for e in va_eps
+    )
     again = GeoHATDataset(stores["a"], split="val", val_fraction=0.3, split_seed=3)
     assert again.episode_ids.tolist() == va.episode_ids.tolist()
-    others = {tuple(GeoHATDataset(stores["a"], split="val", val_fraction=0.3, split_seed=s)
-                    .episode_ids.tolist()) for s in range(6)}
+    others = {
+        tuple(
+            GeoHATDataset(
+                stores["a"], split="val", val_fraction=0.3, split_seed=s
+            ).episode_ids.tolist()
+        )
+        for s in range(6)
+    }
     assert len(others) > 1  # the seed matters
     # tiny fraction still yields one val episode; 0 yields none
     assert GeoHATDataset(stores["b"], split="val", val_fraction=0.01).num_episodes == 1
@@ -222,8 +250,12 @@ def test_split_by_episode(stores: dict) -> None:
 
 # ------------------------------------------------------------------------------ crops etc.
 def _find_offset(crop: np.ndarray, full: np.ndarray) -> tuple[int, int]:
-    hits = [(i, j) for i in range(3) for j in range(3)
-            if np.array_equal(full[i: i + 126, j: j + 126], crop)]
+    hits = [
+        (i, j)
+        for i in range(3)
+        for j in range(3)
+        if np.array_equal(full[i : i + 126, j : j + 126], crop)
+    ]
     assert len(hits) == 1
     return hits[0]
 
@@ -238,10 +270,14 @@ def test_random_crop_train_centre_val(stores: dict, raw_a: dict) -> None:
         g = raw_a["starts"][int(b["episode"][i])] + int(b["step"][i])
         off = _find_offset(b["pointmap"]["head"][i].numpy(), raw_a["head/pointmap"][g])
         top, left = off
-        np.testing.assert_array_equal(b["pointmap_valid"]["head"][i].numpy(),
-                                      raw_a["head/pointmap_valid"][g, top: top + 126, left: left + 126])
-        np.testing.assert_array_equal(b["rgb"]["head"][i].numpy(),
-                                      raw_a["head/rgb"][g, top: top + 126, left: left + 126].transpose(2, 0, 1))
+        np.testing.assert_array_equal(
+            b["pointmap_valid"]["head"][i].numpy(),
+            raw_a["head/pointmap_valid"][g, top : top + 126, left : left + 126],
+        )
+        np.testing.assert_array_equal(
+            b["rgb"]["head"][i].numpy(),
+            raw_a["head/rgb"][g, top : top + 126, left : left + 126].transpose(2, 0, 1),
+        )
         offsets.append(off)
     assert len(set(offsets)) >= 5  # 9 placements, dozens of samples
     # another epoch draws other offsets for the same samples
@@ -267,8 +303,9 @@ def test_rgb_float(stores: dict, ds_all: GeoHATDataset) -> None:
 def test_depth_perturbations(stores: dict, ds_all: GeoHATDataset) -> None:
     idx = np.arange(0, len(ds_all), 5)
     clean = ds_all.get_batch(idx)
-    p = GeoHATDataset(stores["a"], split="all", depth_noise_sigma_mm=100.0,
-                      depth_dropout_fraction=0.2)
+    p = GeoHATDataset(
+        stores["a"], split="all", depth_noise_sigma_mm=100.0, depth_dropout_fraction=0.2
+    )
     b = p.get_batch(idx)
     for cam in CAMERAS:
         pm, v = b["pointmap"][cam].numpy(), b["pointmap_valid"][cam].numpy()
@@ -279,8 +316,12 @@ def test_depth_perturbations(stores: dict, ds_all: GeoHATDataset) -> None:
         assert v.sum() < 0.85 * v0.sum()  # ~20 % of all pixels dropped
         # noise moves points along their rays: x/z unchanged where still valid
         both = v & v0
-        np.testing.assert_allclose(pm[..., 0][both] / pm[..., 2][both],
-                                   pm0[..., 0][both] / pm0[..., 2][both], rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            pm[..., 0][both] / pm[..., 2][both],
+            pm0[..., 0][both] / pm0[..., 2][both],
+            rtol=1e-4,
+            atol=1e-6,
+        )
     # same sample, same corruption, in a batch or alone
     _assert_trees_equal(_squeeze(p.get_batch(idx[3:4])), p[int(idx[3])])
     # off by default
@@ -295,10 +336,12 @@ def test_pooled_stores(stores: dict) -> None:
     b = ds.get_batch(np.arange(len(ds)))
     assert set(b["episode"].tolist()) == set(range(n_a + len(LENGTHS_B)))
     sa, sb = open_store(stores["a"]).stats(), open_store(stores["b"]).stats()
-    np.testing.assert_allclose(ds.action_normalizer.min,
-                               np.minimum(sa["action"]["min"], sb["action"]["min"]))
-    np.testing.assert_allclose(ds.state_normalizer.max,
-                               np.maximum(sa["state"]["max"], sb["state"]["max"]))
+    np.testing.assert_allclose(
+        ds.action_normalizer.min, np.minimum(sa["action"]["min"], sb["action"]["min"])
+    )
+    np.testing.assert_allclose(
+        ds.state_normalizer.max, np.maximum(sa["state"]["max"], sb["state"]["max"])
+    )
     pooled = pooled_stats([stores["a"], stores["b"]])
     np.testing.assert_allclose(pooled["action"]["max"], ds.action_normalizer.max)
     # a window of store b's second episode is store b's data
@@ -308,9 +351,11 @@ def test_pooled_stores(stores: dict) -> None:
     i = int(np.flatnonzero((b["episode"] == n_a + 1).numpy() & (b["step"] == 2).numpy())[0])
     g = sb_store.episode_starts[1] + 2
     act = ds.unnormalize_action(b["action_arm"][i], b["action_base"][i]).numpy()
-    np.testing.assert_allclose(act, sb_store.read("action")[g: g + H], atol=2e-6)
-    np.testing.assert_array_equal(b["pointmap"]["wrist"][i].numpy(),
-                                  sb_store.read("wrist/pointmap", g, g + 1)[0, 1:127, 1:127])
+    np.testing.assert_allclose(act, sb_store.read("action")[g : g + H], atol=2e-6)
+    np.testing.assert_array_equal(
+        b["pointmap"]["wrist"][i].numpy(),
+        sb_store.read("wrist/pointmap", g, g + 1)[0, 1:127, 1:127],
+    )
     # each store is split on its own: both contribute val episodes
     va = GeoHATDataset([stores["a"], stores["b"]], split="val", val_fraction=0.2)
     assert {int(ds.episode_store[e]) for e in va.episode_ids} == {0, 1}
@@ -319,7 +364,9 @@ def test_pooled_stores(stores: dict) -> None:
 def test_refuses_to_pool_other_embodiments(stores: dict) -> None:
     with pytest.raises(ValueError, match="embodiments differ") as err:
         GeoHATDataset([stores["a"], stores["tiny"]])
-    assert str(stores["a"].resolve()) in str(err.value) and str(stores["tiny"].resolve()) in str(err.value)
+    assert str(stores["a"].resolve()) in str(err.value) and str(stores["tiny"].resolve()) in str(
+        err.value
+    )
     with pytest.raises(ValueError, match="embodiments differ"):
         pooled_stats([stores["b"], stores["tiny"]])
 
@@ -337,8 +384,12 @@ def _squeeze(tree: dict) -> dict:
 
 
 def _stack(items: list[dict]) -> dict:
-    return {k: _stack([it[k] for it in items]) if isinstance(items[0][k], dict)
-            else torch.stack([it[k] for it in items]) for k in items[0]}
+    return {
+        k: _stack([it[k] for it in items])
+        if isinstance(items[0][k], dict)
+        else torch.stack([it[k] for it in items])
+        for k in items[0]
+    }
 
 
 def test_get_batch_equals_stacked_getitem(stores: dict) -> None:
@@ -361,8 +412,13 @@ def test_dataloader_workers(stores: dict) -> None:
     assert len(ref) == len(got) == -(-len(tr) // 8) > 4
     for a, b in zip(ref, got, strict=True):
         _assert_trees_equal(a, b)
-    seen = sorted(zip(torch.cat([b["episode"] for b in got]).tolist(),
-                      torch.cat([b["step"] for b in got]).tolist(), strict=True))
+    seen = sorted(
+        zip(
+            torch.cat([b["episode"] for b in got]).tolist(),
+            torch.cat([b["step"] for b in got]).tolist(),
+            strict=True,
+        )
+    )
     assert len(seen) == len(tr) == len(set(seen))
     # the sampler advances the epoch: a second pass is another order and other crops
     loader = make_loader(tr, 8, shuffle=True, num_workers=0, seed=5)
@@ -376,30 +432,51 @@ def test_dataloader_workers(stores: dict) -> None:
 
 def test_get_batch_into_preallocated_out(stores: dict) -> None:
     for rgb_dtype in ("uint8", "float32"):
-        tr = GeoHATDataset(stores["a"], split="train", val_fraction=0.2, rgb_dtype=rgb_dtype,
-                           depth_noise_sigma_mm=20.0, depth_dropout_fraction=0.1)
+        tr = GeoHATDataset(
+            stores["a"],
+            split="train",
+            val_fraction=0.2,
+            rgb_dtype=rgb_dtype,
+            depth_noise_sigma_mm=20.0,
+            depth_dropout_fraction=0.1,
+        )
         layout = tr.batch_layout(16)
-        out = {k: ({c: torch.full(v[0], 7, dtype=v[1]) for c, v in d.items()} if isinstance(d, dict)
-                   else torch.full(d[0], 7, dtype=d[1])) for k, d in layout.items()}
+        out = {
+            k: (
+                {c: torch.full(v[0], 7, dtype=v[1]) for c, v in d.items()}
+                if isinstance(d, dict)
+                else torch.full(d[0], 7, dtype=d[1])
+            )
+            for k, d in layout.items()
+        }
         idx = np.array([3, 0, len(tr) - 1, 5, 9])
         got = tr.get_batch(idx, epoch=2, out=out)
         _assert_trees_equal(got, tr.get_batch(idx, epoch=2))
         assert got["pointmap"]["head"].data_ptr() == out["pointmap"]["head"].data_ptr()
-        assert torch.all(out["step"][len(idx):] == 7)  # rows past the batch untouched
+        assert torch.all(out["step"][len(idx) :] == 7)  # rows past the batch untouched
         with pytest.raises(ValueError, match="out"):
             tr.get_batch(np.arange(17), out=out)
 
 
 @pytest.mark.parametrize(("workers", "main_builds"), [(1, None), (1, True), (3, False)])
-def test_loader_workers_equal_in_process(stores: dict, workers: int,
-                                         main_builds: bool | None) -> None:
+def test_loader_workers_equal_in_process(
+    stores: dict, workers: int, main_builds: bool | None
+) -> None:
     """Any worker count, with or without batches built by the main process while it waits,
     persistent workers over several passes, a partial last batch: the batches of the
     in-process loader, pass for pass."""
     ds = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2)
     ref = make_loader(ds, 10, shuffle=True, num_workers=0, seed=2)
-    loader = make_loader(ds, 10, shuffle=True, num_workers=workers, seed=2,
-                         persistent_workers=True, prefetch_factor=1, main_builds=main_builds)
+    loader = make_loader(
+        ds,
+        10,
+        shuffle=True,
+        num_workers=workers,
+        seed=2,
+        persistent_workers=True,
+        prefetch_factor=1,
+        main_builds=main_builds,
+    )
     assert len(loader) == len(ref) == -(-len(ds) // 10) and len(ds) % 10
     for _ in range(2):
         want = [ref_b for ref_b in ref]
@@ -438,6 +515,23 @@ def test_loader_slots_are_reused_only_when_released(stores: dict, workers: int) 
     assert ring.leased == 0 and ring.free == ring.num_slots
 
 
+def test_loader_workers_end_on_sigterm_whatever_the_parent_handles(stores: dict) -> None:
+    # Lightning's SIGTERM handler only records the signal; a forked worker that kept it survived
+    # multiprocessing's terminate() at exit, and the parent waited on it for ever.
+    ds = GeoHATDataset(stores["a"], split="all")
+    old = signal.signal(signal.SIGTERM, lambda *_: None)
+    try:
+        loader = make_loader(ds, 8, shuffle=False, num_workers=1, persistent_workers=True)
+        next(iter(loader))
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    worker = loader._pool.procs[0]
+    worker.terminate()
+    worker.join(timeout=10.0)
+    assert worker.exitcode == -signal.SIGTERM
+    loader.close()
+
+
 def test_loader_abandoned_pass_and_worker_errors(stores: dict, monkeypatch) -> None:
     ds = GeoHATDataset(stores["a"], split="all")
     ref = [b for b in make_loader(ds, 8, shuffle=False, num_workers=0)]
@@ -474,12 +568,14 @@ def test_loader_abandoned_pass_and_worker_errors(stores: dict, monkeypatch) -> N
     loader.close()
 
 
-def test_mmap_cache_created_once_and_reused(stores: dict, tmp_path: Path,
-                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_mmap_cache_created_once_and_reused(
+    stores: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     cache = tmp_path / "cache"
     ram = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2)
-    first = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2,
-                          cache="mmap", cache_dir=cache)
+    first = GeoHATDataset(
+        [stores["a"], stores["b"]], split="train", val_fraction=0.2, cache="mmap", cache_dir=cache
+    )
     files = sorted(cache.rglob("*.npy"))
     assert len(files) == 2 * (2 * 3 + 2)  # 2 stores x (2 cameras x 3 arrays + state + action)
     assert not list(cache.rglob("*.tmp-*"))
@@ -489,10 +585,12 @@ def test_mmap_cache_created_once_and_reused(stores: dict, tmp_path: Path,
         raise AssertionError("zarr data read although the cache exists")
 
     monkeypatch.setattr(DatasetStore, "read", no_zarr)
-    second = GeoHATDataset([stores["a"], stores["b"]], split="val", val_fraction=0.2,
-                           cache="mmap", cache_dir=cache)
-    again = GeoHATDataset([stores["a"], stores["b"]], split="train", val_fraction=0.2,
-                          cache="mmap", cache_dir=cache)
+    second = GeoHATDataset(
+        [stores["a"], stores["b"]], split="val", val_fraction=0.2, cache="mmap", cache_dir=cache
+    )
+    again = GeoHATDataset(
+        [stores["a"], stores["b"]], split="train", val_fraction=0.2, cache="mmap", cache_dir=cache
+    )
     assert {f: f.stat().st_mtime_ns for f in sorted(cache.rglob("*.npy"))} == mtimes
     assert len(second) + len(again) == sum(LENGTHS_A) + sum(LENGTHS_B)
     idx = np.arange(len(ram))
@@ -500,8 +598,9 @@ def test_mmap_cache_created_once_and_reused(stores: dict, tmp_path: Path,
     _assert_trees_equal(first.get_batch(idx), ram.get_batch(idx))
     # workers get file names, not the data
     assert len(pickle.dumps(again)) < 200_000 < len(pickle.dumps(ram))
-    _assert_trees_equal(pickle.loads(pickle.dumps(again)).get_batch(idx[:5]),
-                        ram.get_batch(idx[:5]))
+    _assert_trees_equal(
+        pickle.loads(pickle.dumps(again)).get_batch(idx[:5]), ram.get_batch(idx[:5])
+    )
 
 
 def test_mmap_cache_key_follows_commits(tmp_path: Path, emb: Embodiment) -> None:
@@ -534,12 +633,14 @@ def test_mmap_cache_invalidated_by_a_rewritten_store(tmp_path: Path, emb: Embodi
 
 @pytest.mark.parametrize("cache", ["mmap", "ram"])
 def test_spawn_workers(stores: dict, tmp_path: Path, cache: str) -> None:
-    ds = GeoHATDataset(stores["b"], split="train", val_fraction=0.3, cache=cache,
-                       cache_dir=tmp_path / "c")
+    ds = GeoHATDataset(
+        stores["b"], split="train", val_fraction=0.3, cache=cache, cache_dir=tmp_path / "c"
+    )
     ref = _collect(make_loader(ds, 16, shuffle=True, num_workers=0))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    got = _collect(make_loader(ds, 16, shuffle=True, num_workers=1,
-                               multiprocessing_context="spawn"))
+    got = _collect(
+        make_loader(ds, 16, shuffle=True, num_workers=1, multiprocessing_context="spawn")
+    )
     assert len(ref) == len(got) > 0
     for a, b in zip(ref, got, strict=True):
         _assert_trees_equal(a, b)

@@ -70,6 +70,30 @@ def overfit_run(store: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[s
     return {"result": result, "module": capture.module, "out": out}
 
 
+def test_training_with_workers_leaves_no_worker_behind(store: Path, tmp_path: Path) -> None:
+    # The persistent loader workers are stopped when fit ends (the datamodule's teardown), not
+    # left to the garbage collector or to exit, where they once kept the process waiting.
+    import multiprocessing as mp
+
+    from geohat_data.training import train
+
+    before = set(mp.active_children())
+    result = train(
+        store,
+        CONFIG,
+        tmp_path,
+        max_steps=2,
+        batch_size=8,
+        num_workers=1,
+        progress=False,
+        overrides=FAST,
+        final_validation=False,
+    )
+    assert result.global_step == 2
+    left = [p for p in mp.active_children() if p not in before]
+    assert not left, f"loader workers still running after train(): {left}"
+
+
 def test_tiny_config_overfits_collected_demos(overfit_run: dict[str, Any]) -> None:
     result = overfit_run["result"]
     losses = np.array([loss for _, loss in result.loss_history])

@@ -129,6 +129,7 @@ class GeoHATDataModule(pl.LightningDataModule):
         self.progress = progress
         self.train_set: GeoHATDataset | None = None
         self.val_set: GeoHATDataset | None = None
+        self._loaders: list[GeoHATLoader] = []
 
     @property
     def val_fraction(self) -> float:
@@ -266,13 +267,22 @@ class GeoHATDataModule(pl.LightningDataModule):
             sampler = RankBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=dataset.seed)
         accelerator = getattr(getattr(trainer, "accelerator", None), "__class__", type(None))
         pin = torch.cuda.is_available() and "CUDA" in accelerator.__name__
-        return GeoHATLoader(
+        loader = GeoHATLoader(
             dataset,
             sampler,
             num_workers=self.num_workers,
             pin_memory=pin,
             persistent_workers=self.num_workers > 0,
         )
+        self._loaders.append(loader)
+        return loader
+
+    def teardown(self, stage: str | None = None) -> None:
+        """Stop the persistent loader workers once the Trainer is done with them: left for the
+        garbage collector, they would outlive `fit` (and the process would wait on them at exit)."""
+        for loader in self._loaders:
+            loader.close()
+        self._loaders.clear()
 
     def train_dataloader(self) -> GeoHATLoader:
         return self._loader(self._require(), self.batch_size, shuffle=True)
