@@ -14,7 +14,11 @@ fixed noise seed, EMA weights unless --raw. Printed:
   before and after the demo's first close;
 - the gripper: sign agreement over the executed steps (all windows / the 16 windows before the
   demo's close), and for windows whose chunk contains the demo's close, the predicted close
-  step against the demo's (mean signed error, share predicted at all).
+  step against the demo's (mean signed error, share predicted at all);
+- whether predictions follow the episode: at fixed steps before the demo's close, the executed
+  chunk's summed motion per dimension across episodes (where the cube is makes the demos
+  differ), predicted against demonstrated: R^2 (0: no better than one motion for every
+  episode, as a policy blind to the cube would predict) and the correlation.
 """
 
 from __future__ import annotations
@@ -144,6 +148,30 @@ def main() -> None:
                 f"  {r:+3d}: pred {pred[sel, 0, g_col].mean():+.2f}  demo "
                 f"{demo[sel, 0, g_col].mean():+.2f}"
             )
+
+    print(
+        "\ndoes the prediction follow the episode? executed chunk's summed motion across "
+        "episodes, at steps before the demo's close (R^2 of predicted vs demo; corr):"
+    )
+    dims = {names[d]: c for c, d in enumerate(arm_dims) if c != g_col}
+    dims.update({names[d]: len(arm_dims) + k for k, d in enumerate(
+        pol.action_normalization.base_dims)})  # fmt: skip
+    for r in (-60, -40, -20, -10):
+        rows = np.flatnonzero(rel == r)
+        if len(rows) < 4:
+            continue
+        dem = np.where(exe[rows, :, None], demo[rows, :n_exec], 0).sum(1)
+        prd = np.where(exe[rows, :, None], pred[rows, :n_exec], 0).sum(1)
+        cells = []
+        for name, c in dims.items():
+            d, q = dem[:, c], prd[:, c]
+            sst = ((d - d.mean()) ** 2).sum()
+            if sst < 1e-9:
+                continue
+            r2 = 1.0 - ((q - d) ** 2).sum() / sst
+            corr = np.corrcoef(d, q)[0, 1] if q.std() > 1e-9 else float("nan")
+            cells.append(f"{name} {r2:+.2f}/{corr:+.2f}")
+        print(f"  {r:+4d} ({len(rows)} episodes): " + ", ".join(cells))
 
 
 if __name__ == "__main__":
