@@ -162,14 +162,15 @@ def evaluate_diagnosed(
         _RolloutConfig,
         eval_seeds,
         run_policy_rollouts,
+        task_for_policy,
     )
     from geohat_data.sim.runtime import make_env
     from geohat_data.sim.tasks import get_task
     from geohat_data.training.checkpoint import load_policy
 
-    task = get_task(task_name)
-    spec = rollout_spec_for_task(task)
     policy = load_policy(checkpoint, device="cpu", use_ema=use_ema)
+    task = task_for_policy(get_task(task_name), policy)
+    spec = rollout_spec_for_task(task)
     if n_action_steps is not None:
         policy.n_action_steps = int(n_action_steps)
     seeds = eval_seeds(runs, episodes, EVAL_SEED_OFFSET if seed_offset is None else seed_offset)

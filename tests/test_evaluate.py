@@ -183,3 +183,27 @@ def test_evaluate_end_to_end_on_a_builtin_task(run: Any, tmp_path: Path) -> None
     )
     assert out.exit_code == 2 and "download_asset ReplicaCAD" in out.output
     assert not assets.exists()
+
+
+def test_a_privileged_state_checkpoint_is_evaluated_with_its_extras() -> None:
+    """A checkpoint trained with the object pose added to the state (the perception ablation)
+    is evaluated on its task with that extra in the state; other mismatches stay refused."""
+    from types import SimpleNamespace
+
+    from geohat_data.sim.evaluate import _check_task_fits, task_for_policy
+    from geohat_data.sim.tasks import get_task
+
+    task = get_task(TASK)
+    assert task.privileged_extras == ()
+    names = (*task.state_names, *(f"obj_pose_wrt_base_{i}" for i in range(7)))
+    policy = SimpleNamespace(state_names=names)
+    fitted = task_for_policy(task, policy)
+    assert fitted.privileged_extras == ("obj_pose_wrt_base",)
+    assert fitted.state_names == names
+    assert task_for_policy(task, SimpleNamespace(state_names=task.state_names)) is task
+
+    # A state built from other terms is not patched: the fit check names both sizes.
+    other = SimpleNamespace(state_names=task.state_names[:12], embodiment=None)
+    assert task_for_policy(task, other) is task
+    with pytest.raises(ValueError, match="31-dim state.*12 dims"):
+        _check_task_fits(task, other)

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from geohat_data.embodiment import Embodiment
+from geohat_data.embodiment import Embodiment, state_composition
 from geohat_data.sim.rollout import Slot, run_episodes
 from geohat_data.sim.runtime import num_envs_of
 
@@ -356,6 +356,22 @@ def _run_with_workers(
 
 
 # ------------------------------------------------------------------------------- evaluate
+def task_for_policy(task: Any, policy: Any) -> Any:
+    """The task as the policy observes it: a checkpoint trained with privileged extras the task
+    does not record (an ablation, e.g. the object pose in the state) is evaluated on the same
+    task with those extras added to its state; any other mismatch is left for
+    `_check_task_fits` to report."""
+    if tuple(task.state_names) == tuple(policy.state_names):
+        return task
+    try:
+        terms, extras = state_composition(policy.state_names)
+    except ValueError:
+        return task
+    if list(terms) != list(task.state_terms) or not set(task.privileged_extras) <= set(extras):
+        return task
+    return task.replace(state={"privileged_extras": list(extras)})
+
+
 def _check_task_fits(task: Any, policy: Any) -> None:
     if tuple(task.state_names) != tuple(policy.state_names):
         raise ValueError(
@@ -458,6 +474,7 @@ def evaluate(
             need_expert=False,
         )
     policy = load_policy(checkpoint, device=device, use_ema=use_ema)
+    spec_task = task_for_policy(spec_task, policy)
     _check_task_fits(spec_task, policy)
     policy_info = policy.describe()
 
