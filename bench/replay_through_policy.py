@@ -6,7 +6,8 @@ Run: ``OMP_NUM_THREADS=1 .venv/bin/python bench/replay_through_policy.py CKPT [-
 [--episodes 3]``.
 
 Each stored episode is reset from its seed and stepped twice: with its recorded actions, and
-with the same actions sent through the policy's normalizers and bounds. Printed per episode:
+with the same actions normalized and sent through `RunnablePolicy.env_actions`, the
+method that turns every predicted chunk into env actions. Printed per episode:
 the step of the first success of each replay (the store's episodes end at their first
 success) and the largest change the action path made to an action. A replay through the
 policy's path that fails where the recorded one succeeds points at the action path, not at
@@ -55,16 +56,14 @@ def main() -> None:
     task = task_for_policy(get_task(args.task or store.attrs["task"]), policy)
     norm = policy.action_normalization
     env = make_env(rollout_spec_for_task(task))
-    starts = np.concatenate([[0], np.cumsum(store.episode_lengths)])
     try:
-        for e in range(min(args.episodes, len(store.episode_lengths))):
+        for e in range(min(args.episodes, store.num_episodes)):
             seed = int(store.episode_meta(e)["seed"])
-            recorded = np.asarray(store.read("action", starts[e], starts[e + 1]), np.float32)
+            steps = store.episode_slice(e)
+            recorded = np.asarray(store.read("action", steps.start, steps.stop), np.float32)
             arm = norm.arm.normalize(recorded[:, norm.arm_dims])
             base = norm.base.normalize(recorded[:, norm.base_dims])
-            through = np.asarray(norm.unnormalize(arm, base), np.float32)
-            if policy.action_bounds is not None:
-                through = np.clip(through, *policy.action_bounds)
+            through = policy.env_actions(arm, base)
             print(
                 f"episode {e} (seed {seed}, {len(recorded)} steps): recorded actions succeed at "
                 f"step {_replay(env, seed, recorded)}, through the policy's action path at step "

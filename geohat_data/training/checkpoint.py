@@ -278,6 +278,16 @@ class RunnablePolicy:
             to_numpy(arm, np.float32), to_numpy(base, np.float32)
         )
 
+    def env_actions(
+        self, arm: np.ndarray | torch.Tensor, base: np.ndarray | torch.Tensor
+    ) -> np.ndarray:
+        """Policy outputs in [-1, 1] -> the raw actions sent to the env: unnormalized, then
+        clipped to the embodiment's action bounds."""
+        actions = self.unnormalize(arm, base)
+        if self.action_bounds is not None:
+            np.clip(actions, self.action_bounds[0], self.action_bounds[1], out=actions)
+        return actions
+
     @torch.no_grad()
     def predict_normalized(
         self,
@@ -302,10 +312,7 @@ class RunnablePolicy:
     ) -> np.ndarray:
         """(B, H, A) float32 raw actions, clipped to the embodiment's action bounds."""
         out = self.predict_normalized(obs, generator=generator, rows=rows, rngs=rngs)
-        actions = self.unnormalize(out["action_arm"], out["action_base"])
-        if self.action_bounds is not None:
-            np.clip(actions, self.action_bounds[0], self.action_bounds[1], out=actions)
-        return actions
+        return self.env_actions(out["action_arm"], out["action_base"])
 
     def reset(self, num_envs: int | None = None, env_ids: Sequence[int] | None = None) -> None:
         """Forget queued actions: all envs (optionally resizing to `num_envs`) or `env_ids`."""
