@@ -69,6 +69,8 @@ def _train_variant(
         common["batch_size"] = args.batch_size
     run_dir = work / f"train_{name}"
     plan_file = run_dir / "bench_plan.json"
+    batch = args.batch_size or _config_batch(args.config)
+    keep = args.keep_checkpoints or bool(args.eval_every_minutes)
     if plan_file.exists():
         plan = json.loads(plan_file.read_text())
     elif args.steps:
@@ -77,16 +79,20 @@ def _train_variant(
         run_dir.mkdir(parents=True, exist_ok=True)
         plan_file.write_text(json.dumps(plan))
     else:
-        calib = train(
-            store,
-            args.config,
-            work / f"calibrate_{name}",
-            max_steps=args.calib_steps,
-            final_validation=False,
-            **common,
-        )
-        sps = calib.samples_per_s or 1.0
-        batch = args.batch_size or _config_batch(args.config)
+        calib_dir = work / f"calibrate_{name}"
+        if args.train_devices > 1:
+            sps = _train_ddp(store, args, sets | overrides, calib_dir, args.calib_steps, batch)
+            sps = sps["samples_per_s"] or 1.0
+        else:
+            calib = train(
+                store,
+                args.config,
+                calib_dir,
+                max_steps=args.calib_steps,
+                final_validation=False,
+                **common,
+            )
+            sps = calib.samples_per_s or 1.0
         s_per_step = batch / sps
         # Validation every val_every_steps costs a few batches more; 5 % covers it at CPU sizes.
         steps = max(args.calib_steps + 1, int(0.95 * args.minutes * 60 / s_per_step))
@@ -98,13 +104,22 @@ def _train_variant(
         f"in ~{args.minutes:g} min"
     )
     t = time.perf_counter()
+    if args.train_devices > 1:
+        summary = _train_ddp(store, args, sets | overrides, run_dir, plan["max_steps"], batch, keep)
+        print(f"[{name}] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s")
+        return {
+            "train": summary,
+            "plan": plan,
+            "train_wall_s": time.perf_counter() - t,
+            "checkpoint": summary["checkpoint"],
+        }
     result = train(
         store,
         args.config,
         run_dir,
         max_steps=plan["max_steps"],
         max_time_s=1.2 * args.minutes * 60,
-        keep_checkpoints=args.keep_checkpoints,
+        keep_checkpoints=keep,
         **common,
     )
     print(f"[{name}] {result.summary()}")
@@ -114,6 +129,83 @@ def _train_variant(
         "train_wall_s": time.perf_counter() - t,
         "checkpoint": result.checkpoint,
     }
+
+
+def _train_ddp(
+    store: Path,
+    args: argparse.Namespace,
+    sets: dict[str, Any],
+    out_dir: Path,
+    steps: int,
+    batch: int,
+    keep: bool = False,
+) -> dict[str, Any]:
+    """`geohat-data train` with --train-devices DDP processes on the CPU (gloo), batch / N per
+    rank (the same samples per step as one process), one torch thread each; in a subprocess
+    because Lightning's DDP launcher starts the other ranks by rerunning the command. Returns
+    the run's train_summary.json (samples/s over all ranks)."""
+    import subprocess
+    import sys
+
+    n = args.train_devices
+    if batch % n:
+        raise SystemExit(f"--train-devices {n}: the batch ({batch}) must divide by it")
+    cmd = [
+        sys.executable, "-m", "geohat_data.cli", "train", "--dataset", str(store),
+        "--config", args.config, "--out", str(out_dir), "--max-steps", str(steps),
+        "--batch-size", str(batch // n), "--accelerator", "cpu", "--devices", str(n),
+        "--strategy", "ddp", "--no-progress",
+    ]  # fmt: skip
+    for key, value in sets.items():
+        cmd += ["--set", f"{key}={json.dumps(value)}"]
+    if keep:
+        cmd.append("--keep-checkpoints")
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    subprocess.run(cmd, env=env, check=True)
+    return json.loads((out_dir / "train_summary.json").read_text())
+
+
+def _evaluate_along_run(
+    name: str, out: dict[str, Any], final: Any, task: Any, args: argparse.Namespace, work: Path
+) -> None:
+    """Success at the first checkpoint after every --eval-every-minutes of training (the last
+    one is the main evaluation's), on the main evaluation's seeds; a table and a plot."""
+    from geohat_data.sim.evaluate_run import (
+        CheckpointEval,
+        describe_checkpoint,
+        evaluate_checkpoints,
+        every_minutes,
+        format_table,
+        plot_success,
+        run_checkpoints,
+    )
+
+    ckpts = every_minutes(run_checkpoints(work / f"train_{name}"), args.eval_every_minutes)
+    last = describe_checkpoint(out["checkpoint"])
+    earlier = [c for c in ckpts if c.global_step < last.global_step]
+    evals = evaluate_checkpoints(
+        earlier,
+        task,
+        episodes=args.episodes,
+        runs=args.runs,
+        workers=args.workers,
+        progress=not args.no_progress,
+        json_out=work / f"eval_along_{name}.json",
+    )
+    evals.append(CheckpointEval(last, final))
+    print(f"[{name}] success against training time:\n{format_table(evals)}")
+    plot = plot_success(evals, work / f"success_vs_time_{name}.png")
+    out["along_run"] = [
+        {
+            "global_step": e.checkpoint.global_step,
+            "train_minutes": e.checkpoint.train_minutes,
+            "mean": e.report.mean,
+            "std": e.report.std,
+            "per_run": e.report.per_run,
+        }
+        for e in evals
+    ]
+    out["along_run_plot"] = str(plot)
 
 
 def _config_batch(config: str) -> int:
@@ -182,6 +274,20 @@ def main() -> None:
         metavar="NAME",
         help="Add a privileged term to the recorded state, e.g. obj_pose_wrt_base (an "
         "ablation: it tells not seeing the object from not imitating the motion).",
+    )
+    ap.add_argument(
+        "--train-devices",
+        type=int,
+        default=1,
+        help="Train with N DDP processes on the CPU (gloo, one thread each, batch / N per rank).",
+    )
+    ap.add_argument(
+        "--eval-every-minutes",
+        type=float,
+        default=None,
+        metavar="M",
+        help="Also evaluate the checkpoint after every M minutes of training (keeps them all): "
+        "success against training time, a table and success_vs_time_<variant>.png.",
     )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
@@ -262,6 +368,8 @@ def main() -> None:
             "predict_ms": ev.predict_ms,
             "videos": ev.videos,
         }
+        if args.eval_every_minutes:
+            _evaluate_along_run(name, out, ev, task, args, work)
         results["variants"][name] = out
         (work / "results.json").write_text(json.dumps(results, indent=2, default=str))
 

@@ -207,3 +207,60 @@ def test_a_privileged_state_checkpoint_is_evaluated_with_its_extras() -> None:
     assert task_for_policy(task, other) is task
     with pytest.raises(ValueError, match="31-dim state.*12 dims"):
         _check_task_fits(task, other)
+
+
+def test_a_runs_checkpoints_are_evaluated_and_plotted_against_training_time(
+    store: Path, tmp_path: Path
+) -> None:
+    """Every kept checkpoint records the training seconds at its save (summed over starts: a
+    resumed run goes on counting); `evaluate --run` evaluates each on the same seeds, tables
+    them and plots success against training minutes."""
+    from click.testing import CliRunner
+
+    from geohat_data.sim.evaluate_run import run_checkpoints
+    from geohat_data.training import train
+    from geohat_data.training.cli import evaluate_cmd
+
+    out = tmp_path / "run"
+    kw = dict(
+        batch_size=8, num_workers=0, progress=False, limit_val_batches=1, keep_checkpoints=True,
+        overrides={"training.val_every_steps": 2, "training.checkpoint_every_steps": 2},
+    )  # fmt: skip
+    train(store, "geohat_cpu_tiny", out, max_steps=4, **kw)
+    first = run_checkpoints(out)
+    assert [c.global_step for c in first] == [2, 4]
+    assert 0 < first[0].train_elapsed_s < first[1].train_elapsed_s
+    train(store, "geohat_cpu_tiny", out, max_steps=6, **kw)  # resumes at step 4
+    ckpts = run_checkpoints(out)
+    assert [c.global_step for c in ckpts] == [2, 4, 6]
+    assert ckpts[2].train_elapsed_s > ckpts[1].train_elapsed_s == first[1].train_elapsed_s
+
+    report = tmp_path / "several.json"
+    res = CliRunner().invoke(
+        evaluate_cmd,
+        ["--run", str(out), "--task", TASK, "--episodes", "1", "--runs", "1", "--max-steps", "4",
+         "--workers", "0", "--no-progress", "--json-out", str(report)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    saved = json.loads(report.read_text())["checkpoints"]
+    assert [c["global_step"] for c in saved] == [2, 4, 6]
+    assert len({tuple(r["seed"] for r in c["report"]["results"]) for c in saved}) == 1
+    assert (out / "success_vs_time.png").stat().st_size > 1000
+    assert "train min" in res.output and len(res.output.split("success")) > 3
+    # Neither a checkpoint nor a run: a usage error that says what to give.
+    res = CliRunner().invoke(evaluate_cmd, ["--task", TASK])
+    assert res.exit_code == 2 and "--checkpoint FILE" in res.output
+
+
+def test_every_minutes_keeps_the_first_checkpoint_past_each_mark_and_the_last() -> None:
+    from geohat_data.sim.evaluate_run import RunCheckpoint, every_minutes
+
+    ckpts = [RunCheckpoint(Path(f"s{i}"), 500 * i, 60.0 * m) for i, m in
+             enumerate([4, 8, 12, 16, 20.5, 23], start=1)]  # fmt: skip
+    assert [c.global_step for c in every_minutes(ckpts, 10)] == [1500, 2500, 3000]
+    assert every_minutes(ckpts, 100) == [ckpts[-1]]
+    # Older checkpoints without their training time: all of them.
+    old = [RunCheckpoint(Path("a"), 500, None), RunCheckpoint(Path("b"), 1000, None)]
+    assert every_minutes(old, 10) == old
+    with pytest.raises(ValueError, match="minutes must be > 0"):
+        every_minutes(ckpts, 0)

@@ -4,7 +4,8 @@ wrap it with the stored normalizers, embodiment and observation conversion.
 A checkpoint is Lightning's own file (`last.ckpt`, resumable) with one extra entry,
 `checkpoint["geohat"]` (see `module.GeoHATLitModule.checkpoint_payload`): the run's
 `meta.RunMeta.to_dict()` (configs, dimensions, cameras, normalizers, datasets, split) plus
-`format`, `version`, `global_step` and `ema` ({"names": trainable parameter names, "state":
+`format`, `version`, `global_step`, `train_elapsed_s` (training wall seconds at the save, summed
+over the run's starts; absent in checkpoints written before it was recorded) and `ema` ({"names": trainable parameter names, "state":
 EMAModel.state_dict()}).
 
 Everything but the tensors is plain data, so the file loads with `torch.load(weights_only=True)`.
@@ -43,6 +44,7 @@ class LoadedCheckpoint:
     meta: dict[str, Any]
     state_dict: dict[str, torch.Tensor]
     global_step: int
+    train_elapsed_s: float | None = None
 
 
 def read_checkpoint(path: str | Path) -> LoadedCheckpoint:
@@ -71,8 +73,13 @@ def read_checkpoint(path: str | Path) -> LoadedCheckpoint:
         for k, v in ckpt["state_dict"].items()
         if k.startswith(_POLICY_PREFIX)
     }
+    elapsed = meta.get("train_elapsed_s")
     return LoadedCheckpoint(
-        path, meta, state, int(meta.get("global_step", ckpt.get("global_step", 0)))
+        path,
+        meta,
+        state,
+        int(meta.get("global_step", ckpt.get("global_step", 0))),
+        None if elapsed is None else float(elapsed),
     )
 
 

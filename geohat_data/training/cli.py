@@ -204,9 +204,32 @@ def train_cmd(
 @click.command("evaluate")
 @click.option(
     "--checkpoint",
-    required=True,
+    "checkpoints",
+    multiple=True,
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="A training checkpoint (<run>/checkpoints/last.ckpt).",
+    help="A training checkpoint (<run>/checkpoints/last.ckpt); repeat it to evaluate several "
+    "on the same seeds.",
+)
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    default=None,
+    help="A training run folder: evaluate its checkpoints (step*.ckpt, kept with "
+    "--keep-checkpoints, and last.ckpt) and plot success against training time.",
+)
+@click.option(
+    "--every-minutes",
+    type=float,
+    default=None,
+    help="With --run: only the first checkpoint after every M minutes of training (and the last).",
+)
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Several checkpoints: where to write the success-vs-training-time PNG "
+    "(default: <run>/success_vs_time.png).",
 )
 @click.option("--task", "task_name", required=True, help="A task from `geohat-data tasks`.")
 @click.option(
@@ -283,7 +306,10 @@ def train_cmd(
 @ray_options()
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def evaluate_cmd(
-    checkpoint: Path,
+    checkpoints: tuple[Path, ...],
+    run_dir: Path | None,
+    every_minutes: float | None,
+    plot: Path | None,
     task_name: str,
     episodes: int,
     runs: int,
@@ -309,11 +335,30 @@ def evaluate_cmd(
 ) -> None:
     """Roll a trained policy out in TASK's env on unseen seeds (predict 16 actions, execute 8)
     and print the success rate, mean +- std over runs, as the paper reports it. MS-HAB tasks
-    run full 200-step episodes on MS-HAB's task plans (`--split val`: its held-out ones)."""
+    run full 200-step episodes on MS-HAB's task plans (`--split val`: its held-out ones).
+    Several checkpoints (`--checkpoint` repeated, or `--run`) are evaluated on the same seeds,
+    then tabled and plotted against training time."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from geohat_data.config import ConfigError
     from geohat_data.sim.evaluate import EVAL_SEED_OFFSET, check_evaluation, evaluate
     from geohat_data.training.checkpoint import CheckpointError
+
+    if not checkpoints and run_dir is None:
+        raise click.UsageError("give --checkpoint FILE (repeatable) or --run DIR")
+    if every_minutes is not None and run_dir is None:
+        raise click.UsageError("--every-minutes selects among a --run folder's checkpoints")
+    if run_dir is not None or len(checkpoints) > 1:
+        _evaluate_several(checkpoints, run_dir, every_minutes, plot, task_name, json_out, check, dict(
+            episodes=episodes, runs=runs,
+            seed_offset=EVAL_SEED_OFFSET if seed_offset is None else seed_offset,
+            depth_noise_mm=depth_noise_mm, depth_dropout=depth_dropout, max_steps=max_steps,
+            workers=workers, num_envs=num_envs, device=device, sim_backend=sim_backend,
+            asset_dir=asset_dir, checkpoint_root=checkpoint_root, split=split,
+            allow_uneven_scenes=allow_uneven_scenes, allow_seen_seeds=allow_seen_seeds,
+            progress=not no_progress, ray=ray_opts,
+        ))  # fmt: skip
+        return
+    checkpoint = checkpoints[0]
 
     if check:
         try:
@@ -382,3 +427,53 @@ def evaluate_cmd(
                 {"success_mean": report.mean, "success_std": report.std, "per_run": report.per_run}
             )
         )
+
+
+def _evaluate_several(
+    checkpoints: tuple[Path, ...],
+    run_dir: Path | None,
+    every_minutes: float | None,
+    plot: Path | None,
+    task_name: str,
+    json_out: Path | None,
+    check: bool,
+    kwargs: dict,
+) -> None:
+    """`evaluate --run` / repeated `--checkpoint`: each on the same seeds, a table, a plot."""
+    from geohat_data.config import ConfigError
+    from geohat_data.sim.evaluate_run import (
+        describe_checkpoint,
+        evaluate_checkpoints,
+        format_table,
+        plot_success,
+        run_checkpoints,
+    )
+    from geohat_data.sim.evaluate_run import every_minutes as select_every
+    from geohat_data.training.checkpoint import CheckpointError
+
+    if check:
+        raise click.UsageError("--check takes one --checkpoint")
+    try:
+        chosen = [describe_checkpoint(c) for c in checkpoints]
+        if run_dir is not None:
+            found = run_checkpoints(run_dir)
+            chosen += select_every(found, every_minutes) if every_minutes else found
+        click.echo(
+            f"evaluating {len(chosen)} checkpoint(s): "
+            + ", ".join(f"{c.path.name} (step {c.global_step})" for c in chosen)
+        )
+        evals = evaluate_checkpoints(chosen, task_name, json_out=json_out, **kwargs)
+    except KeyboardInterrupt:
+        click.echo("\ninterrupted", err=True)
+        sys.exit(130)
+    except (ConfigError, CheckpointError, FileNotFoundError, ValueError, RuntimeError) as exc:
+        _fail(str(exc))
+    for e in evals:
+        click.echo(f"{e.checkpoint.path}: {e.report.summary()}")
+    click.echo(format_table(evals))
+    if plot is None:
+        base = run_dir if run_dir is not None else chosen[0].path.resolve().parent.parent
+        plot = base / "success_vs_time.png"
+    click.echo(f"plot: {plot_success(evals, plot)}")
+    if json_out is not None:
+        click.echo(f"report: {json_out}")

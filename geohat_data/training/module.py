@@ -10,6 +10,7 @@ datasets' seeds and the EMA state (see `geohat_data.training.checkpoint`), so
 from __future__ import annotations
 
 import copy
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -87,6 +88,10 @@ class GeoHATLitModule(pl.LightningModule):
         ema_cfg = self.training_cfg.ema
         self.ema = make_ema(self._trainable, ema_cfg) if ema_cfg.enabled else None
         self._ema_swapped = False
+        # Training wall seconds: of the starts before this one (from the resumed checkpoint),
+        # and when this start's fit began.
+        self._elapsed_before_s = 0.0
+        self._fit_t0: float | None = None
 
     @property
     def trainable(self) -> list[torch.nn.Parameter]:
@@ -119,6 +124,15 @@ class GeoHATLitModule(pl.LightningModule):
         self._ema_swapped = False
 
     # ------------------------------------------------------------------------ training
+    def on_fit_start(self) -> None:
+        self._fit_t0 = time.perf_counter()
+
+    def train_elapsed_s(self) -> float:
+        """Wall seconds of training so far, summed over the run's starts (validation and
+        checkpoint writes included; a start's set-up before `fit` not)."""
+        now = 0.0 if self._fit_t0 is None else time.perf_counter() - self._fit_t0
+        return self._elapsed_before_s + now
+
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         out = self.policy.compute_loss(batch)
         bs = int(batch["state"].shape[0])
@@ -203,6 +217,7 @@ class GeoHATLitModule(pl.LightningModule):
                 "format": META_FORMAT,
                 "version": META_VERSION,
                 "global_step": int(self.global_step),
+                "train_elapsed_s": self.train_elapsed_s(),
                 "ema": None,
             }
         )
@@ -224,6 +239,7 @@ class GeoHATLitModule(pl.LightningModule):
         payload = checkpoint.get(CHECKPOINT_KEY)
         if payload is None:
             raise ValueError("not a GeoHAT training checkpoint (no 'geohat' entry)")
+        self._elapsed_before_s = float(payload.get("train_elapsed_s") or 0.0)
         ema = payload.get("ema")
         if self.ema is not None and ema is not None:
             if list(ema["names"]) != self._trainable_names:
