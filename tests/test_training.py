@@ -94,6 +94,41 @@ def test_training_with_workers_leaves_no_worker_behind(store: Path, tmp_path: Pa
     assert not left, f"loader workers still running after train(): {left}"
 
 
+@pytest.mark.parametrize("num_workers", [0, 1])
+def test_the_same_command_twice_trains_the_same_weights(
+    store: Path, tmp_path: Path, num_workers: int
+) -> None:
+    """Seeded init, data order, crops and diffusion noise (a loader worker included): two runs
+    of one command give the same loss at every step and the same final weights, bit for bit,
+    on CPU with a fixed thread count."""
+    from geohat_data.training import read_checkpoint, train
+
+    runs = [
+        train(
+            store,
+            CONFIG,
+            tmp_path / f"run{i}",
+            max_steps=5,
+            batch_size=8,
+            num_workers=num_workers,
+            progress=False,
+            overrides=FAST,
+            final_validation=False,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    assert len(runs[0].loss_history) == 5
+    assert runs[0].loss_history == runs[1].loss_history
+    a, b = (read_checkpoint(r.checkpoint).state_dict for r in runs)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # A different seed is a different run (the comparison above can fail).
+    other = train(
+        store, CONFIG, tmp_path / "seed1", max_steps=5, batch_size=8, num_workers=num_workers,
+        progress=False, overrides={**FAST, "training.seed": 1}, final_validation=False,
+    )  # fmt: skip
+    assert other.loss_history != runs[0].loss_history
+
+
 def test_tiny_config_overfits_collected_demos(overfit_run: dict[str, Any]) -> None:
     result = overfit_run["result"]
     losses = np.array([loss for _, loss in result.loss_history])
