@@ -265,7 +265,8 @@ def main() -> None:
         default=[],
         metavar="KEY=V[,V...]",
         help="Override a key of the task's expert spec for the collection, e.g. "
-        "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets).",
+        "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets) or "
+        "base_controller=polar (scripted: the smooth base controller).",
     )
     ap.add_argument(
         "--privileged-extra",
@@ -314,7 +315,7 @@ def main() -> None:
         expert = dict(spec.expert)
         for item in args.expert_set:
             key, _, value = item.partition("=")
-            values = [float(v) for v in value.split(",")]
+            values = [yaml.safe_load(v) for v in value.split(",")]
             expert[key] = values if len(values) > 1 else values[0]
         spec = dataclasses.replace(spec, expert=expert)
     report = collect(

@@ -45,6 +45,14 @@ GRASP_DZ = 0.015  # gripper above the cube centre at the grasp, so the fingertip
 HANDLE_OPEN = 1.0 / 3.0
 LOST_HANDLE_DIST = 0.04  # gripper this far from the bar centre: the handle slipped out
 PULL_SPEED = 0.015  # m per control step while pulling / pushing the drawer
+BASE_CONTROLLERS = ("heading", "polar")
+# Polar base controller gains (1/s): v = K_RHO rho cos(alpha), w = K_ALPHA alpha + K_BETA beta.
+POLAR_K_RHO = 1.5
+POLAR_K_ALPHA = 5.0
+POLAR_K_BETA = -1.5
+# Within this distance of the standoff the polar controller only turns to the final yaw and
+# holds the distance along the heading (m); the heading controller does so within 0.04 m.
+SETTLE_RADIUS_M = 0.02
 DRAWER_OVERSHOOT = 0.01  # pull / push this far past the joint limit so it is reached
 
 
@@ -243,9 +251,19 @@ class ScriptedExpert:
         yaw_speed: float = 2.5,
         ik_iters: int = 8,
         standoff_noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        base_controller: str = "heading",
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
+        if base_controller not in BASE_CONTROLLERS:
+            raise ValueError(
+                f"base_controller must be one of {BASE_CONTROLLERS}, got {base_controller!r}"
+            )
+        # "heading": turn to face the target, drive, then turn to the final yaw (a switch a
+        # policy must time to the step). "polar": one smooth law of the pose error in polar
+        # coordinates (Siegwart et al., Autonomous Mobile Robots, 3.6.2), continuous in the
+        # state except within SETTLE_RADIUS_M of the target.
+        self.base_controller = base_controller
         self.task = task
         self.base_gain = base_gain
         self.yaw_gain = yaw_gain
@@ -313,6 +331,12 @@ class ScriptedExpert:
             "yaw_speed": self.yaw_speed,
             "ik_iters": self.ik_iters,
             "ik": "numpy DLS on fetch_torso_up.urdf (torso_lift_link -> gripper_link)",
+            # Only when not the default, so stores collected before the option still resume.
+            **(
+                {}
+                if self.base_controller == "heading"
+                else {"base_controller": self.base_controller}
+            ),
         }
 
     # ------------------------------------------------------------------ state
@@ -671,7 +695,9 @@ class ScriptedExpert:
         x, y, yaw = s.base
         dx, dy = target[0] - x, target[1] - y
         d = float(np.hypot(dx, dy))
-        if d > 0.04 and not track:
+        if self.base_controller == "polar" and not track and d > SETTLE_RADIUS_M:
+            v, w = self._polar_base(d, float(np.arctan2(dy, dx)), float(yaw), float(target[2]))
+        elif d > 0.04 and not track and self.base_controller == "heading":
             # Heading first: turn towards the target (or away from it, reversing, when it lies
             # behind), drive only while roughly facing it.
             heading = np.arctan2(dy, dx)
@@ -690,6 +716,21 @@ class ScriptedExpert:
         w = float(np.clip(w, -self.yaw_speed, self.yaw_speed))
         return np.array([v / fetch.BASE_V_MAX, w / fetch.BASE_W_MAX])
 
+    def _polar_base(
+        self, rho: float, heading: float, yaw: float, goal_yaw: float
+    ) -> tuple[float, float]:
+        """(v m/s, w rad/s) of the polar pose controller: alpha = bearing of the target from
+        the base's heading, beta = goal yaw minus the bearing; v = K_RHO rho cos(alpha),
+        w = K_ALPHA alpha + K_BETA beta (K_RHO > 0, K_BETA < 0, K_ALPHA > K_RHO: converges to
+        the pose along a smooth path). A target behind is reached reversing, with alpha
+        measured from the base's back and no beta term."""
+        alpha = float(wrap_angle(heading - yaw))
+        if abs(alpha) <= np.pi / 2:
+            beta = float(wrap_angle(goal_yaw - heading))
+            return POLAR_K_RHO * rho * np.cos(alpha), POLAR_K_ALPHA * alpha + POLAR_K_BETA * beta
+        alpha = float(wrap_angle(alpha + np.pi))
+        return -POLAR_K_RHO * rho * np.cos(alpha), POLAR_K_ALPHA * alpha
+
 
 def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
     """Factory for `experts.make_expert({"type": "scripted", "task": ..., ...})`."""
@@ -698,4 +739,6 @@ def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
         kwargs["ik_iters"] = int(spec["ik_iters"])
     if "standoff_noise" in spec:
         kwargs["standoff_noise"] = tuple(float(x) for x in spec["standoff_noise"])
+    if "base_controller" in spec:
+        kwargs["base_controller"] = str(spec["base_controller"])
     return ScriptedExpert(task=spec.get("task"), **kwargs)
