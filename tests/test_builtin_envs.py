@@ -318,3 +318,34 @@ def test_standoff_noise_varies_where_the_pick_expert_grasps(envs: Any) -> None:
     np.testing.assert_allclose(grasp_in_base(noisy, 201), spots[1], atol=1e-4)
     with pytest.raises(ValueError, match="standoff_noise"):
         ScriptedExpert(standoff_noise=(0.1, -0.1, 0.0))
+
+
+def test_polar_base_controller_drives_smoothly_and_still_succeeds(envs: Any) -> None:
+    """base_controller=polar: the pick expert still succeeds and places the cube as precisely,
+    while its base yaw command changes by far less from one step to the next than the heading
+    controller's turn-drive-turn switches (what a policy would have to time to the step)."""
+    env = envs("pick")
+
+    def run(expert: ScriptedExpert, seed: int) -> tuple[float, np.ndarray]:
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, obs, np.array([0]))
+        yaw_cmd, at_close = [], None
+        for _ in range(200):
+            action = expert.act(env, obs)
+            yaw_cmd.append(float(action[0, 12]))
+            if at_close is None and action[0, 7] < 0:
+                at_close = obs["extra"]["obj_pose_wrt_base"][0, :2].cpu().numpy().copy()
+            obs, _, _, _, info = env.step(np.clip(action[0], -1, 1))
+            if bool(info["success"][0]):
+                return float(np.abs(np.diff(yaw_cmd)).max()), at_close
+        raise AssertionError(f"seed {seed}: no success (phase {expert._plans[0].phase})")
+
+    for seed in (0, 1):
+        polar_jump, polar_close = run(ScriptedExpert(base_controller="polar"), seed)
+        heading_jump, _ = run(ScriptedExpert(), seed)
+        assert polar_jump < 0.5 < 0.8 < heading_jump, (seed, polar_jump, heading_jump)
+        assert np.abs(polar_close - [0.60, 0.0]).max() < 0.01
+    assert ScriptedExpert(base_controller="polar").describe()["base_controller"] == "polar"
+    assert "base_controller" not in ScriptedExpert().describe()  # old stores still resume
+    with pytest.raises(ValueError, match="base_controller"):
+        ScriptedExpert(base_controller="spline")

@@ -52,6 +52,8 @@ POLAR_K_ALPHA = 5.0
 POLAR_K_BETA = -1.5
 # Within this distance of the standoff the polar controller only turns to the final yaw and
 # holds the distance along the heading (m); the heading controller does so within 0.04 m.
+# With these gains the arm's pull on a drawer handle pushes the base out of reach (open fails):
+# the drawer tasks keep the heading controller.
 SETTLE_RADIUS_M = 0.02
 DRAWER_OVERSHOOT = 0.01  # pull / push this far past the joint limit so it is reached
 
