@@ -615,6 +615,25 @@ def test_mmap_cache_key_follows_commits(tmp_path: Path, emb: Embodiment) -> None
     assert ds.cameras == ["head"] and set(ds.get_batch([0])["rgb"]) == {"head"}
 
 
+def test_mmap_cache_refuses_a_disk_without_room(
+    tmp_path: Path, emb: Embodiment, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A cache that would not fit says so before writing (a full disk cannot be made safely
+    here, so the free space is what shutil reports, patched); nothing partial is left."""
+    from geohat_data.store import cache as store_cache
+
+    path = _write(tmp_path / "small.zarr", emb, (4, 5), 30)
+    cache = tmp_path / "cache"
+    real = shutil.disk_usage
+    monkeypatch.setattr(store_cache.shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
+    with pytest.raises(store_cache.CacheSpaceError, match=r"needs .* GB and 0.00 GB are free"):
+        GeoHATDataset(path, split="all", cache="mmap", cache_dir=cache, cameras=["head"])
+    assert not [f for f in cache.rglob("*") if f.is_file()]
+    monkeypatch.undo()
+    ds = GeoHATDataset(path, split="all", cache="mmap", cache_dir=cache, cameras=["head"])
+    assert len(ds) > 0
+
+
 def test_mmap_cache_invalidated_by_a_rewritten_store(tmp_path: Path, emb: Embodiment) -> None:
     """The same path and episode lengths, other content: the second start must not be served
     the first store's cache, and an unchanged store's second start reads no chunk."""

@@ -16,6 +16,7 @@ import contextlib
 import hashlib
 import mmap
 import os
+import shutil
 import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from geohat_data.store.chunks import ChunkDecoder
-from geohat_data.store.integrity import CorruptChunkError, episodes_of_rows
+from geohat_data.store.integrity import CorruptChunkError, StoreError, episodes_of_rows
 from geohat_data.store.reader import DatasetStore
 
 CACHE_DIR_ENV = "GEOHAT_CACHE_DIR"
@@ -236,8 +237,14 @@ def cache_path(cache_dir: Path, store: DatasetStore, key: str) -> Path:
     return cache_dir / f"{store.path.name}-{digest}" / (key.replace("/", "__") + ".npy")
 
 
+class CacheSpaceError(StoreError):
+    """The disk cache would not fit in the free space of its folder."""
+
+
 def ensure_cached(cache_dir: Path, store: DatasetStore, key: str, bar: Any = None) -> str:
-    """The cache file of data/<key>, written first when missing."""
+    """The cache file of data/<key>, written first when missing (CacheSpaceError, before
+    writing anything, when it would not fit: a memory-mapped write to a full disk kills the
+    process with SIGBUS instead of raising)."""
     path = cache_path(cache_dir, store, key)
     if path.is_file():
         return str(path)
@@ -245,6 +252,14 @@ def ensure_cached(cache_dir: Path, store: DatasetStore, key: str, bar: Any = Non
     arr = store.arrays[key]
     n = store.num_steps
     shape = held_layout(key, (n, *arr.shape[1:]))
+    need = int(np.prod(shape)) * np.dtype(arr.dtype).itemsize
+    free = shutil.disk_usage(path.parent).free
+    if need > free:
+        raise CacheSpaceError(
+            f"{path.parent}: the disk cache of {store.path} '{key}' needs {need / 1e9:.2f} GB "
+            f"and {free / 1e9:.2f} GB are free; free space there, choose another cache folder "
+            "(cache_dir, $GEOHAT_CACHE_DIR) or cache in RAM (--cache ram)"
+        )
     # Written under a private name and renamed into place: readers never see a partial file,
     # and concurrent builders just overwrite each other with identical content.
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
