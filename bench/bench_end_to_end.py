@@ -81,8 +81,10 @@ def _train_variant(
     else:
         calib_dir = work / f"calibrate_{name}"
         if args.train_devices > 1:
-            sps = _train_ddp(store, args, sets | overrides, calib_dir, args.calib_steps, batch)
-            sps = sps["samples_per_s"] or 1.0
+            calib_summary = _train_ddp(
+                store, args, sets | overrides, calib_dir, args.calib_steps, batch
+            )
+            sps = calib_summary["samples_per_s"] or 1.0
         else:
             calib = train(
                 store,

@@ -85,7 +85,7 @@ def every_minutes(checkpoints: Sequence[RunCheckpoint], minutes: float) -> list[
     chosen: list[RunCheckpoint] = []
     mark = minutes
     for c in checkpoints:
-        if c.train_minutes is not None and c.train_minutes >= mark:
+        if c.train_minutes >= mark:
             chosen.append(c)
             while mark <= c.train_minutes:
                 mark += minutes

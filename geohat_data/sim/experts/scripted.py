@@ -718,9 +718,8 @@ class ScriptedExpert:
         w = float(np.clip(w, -self.yaw_speed, self.yaw_speed))
         return np.array([v / fetch.BASE_V_MAX, w / fetch.BASE_W_MAX])
 
-    def _polar_base(
-        self, rho: float, heading: float, yaw: float, goal_yaw: float
-    ) -> tuple[float, float]:
+    @staticmethod
+    def _polar_base(rho: float, heading: float, yaw: float, goal_yaw: float) -> tuple[float, float]:
         """(v m/s, w rad/s) of the polar pose controller: alpha = bearing of the target from
         the base's heading, beta = goal yaw minus the bearing; v = K_RHO rho cos(alpha),
         w = K_ALPHA alpha + K_BETA beta (K_RHO > 0, K_BETA < 0, K_ALPHA > K_RHO: converges to
