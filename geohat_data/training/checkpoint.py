@@ -5,8 +5,8 @@ A checkpoint is Lightning's own file (`last.ckpt`, resumable) with one extra ent
 `checkpoint["geohat"]` (see `module.GeoHATLitModule.checkpoint_payload`): the run's
 `meta.RunMeta.to_dict()` (configs, dimensions, cameras, normalizers, datasets, split) plus
 `format`, `version`, `global_step`, `train_elapsed_s` (training wall seconds at the save, summed
-over the run's starts; absent in checkpoints written before it was recorded) and `ema` ({"names": trainable parameter names, "state":
-EMAModel.state_dict()}).
+over the run's starts; absent in checkpoints written before it was recorded) and `ema`
+({"names": trainable parameter names, "state": EMAModel.state_dict()}).
 
 Everything but the tensors is plain data, so the file loads with `torch.load(weights_only=True)`.
 """
