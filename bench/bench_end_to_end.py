@@ -227,7 +227,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--config", default="geohat_cpu_tiny")
     ap.add_argument("--batch-size", type=int, default=None)
-    ap.add_argument("--calib-steps", type=int, default=20)
+    ap.add_argument(
+        "--calib-steps",
+        type=int,
+        default=None,
+        help="Steps of the timing run that sizes the budget (default 20; 200 with "
+        "--train-devices > 1, whose first steps wait for the last rank to start).",
+    )
     ap.add_argument(
         "--steps",
         type=int,
@@ -294,6 +300,10 @@ def main() -> None:
     )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
+    if args.calib_steps is None:
+        # Measured: 20 DDP steps gave 108 samples/s, 200 gave 267 (the later rank's start-up
+        # stalls the first all-reduces), which sized a 30-minute run at 40 % of its steps.
+        args.calib_steps = 200 if args.train_devices > 1 else 20
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="lightning")
 
