@@ -133,6 +133,32 @@ def test_evaluate_in_worker_processes_gives_the_same_episodes(run: Any) -> None:
     assert spawned.predict_ms is not None  # timings came back from the worker
 
 
+def test_fewer_executed_steps_replan_more_often(run: Any) -> None:
+    """n_action_steps overrides the checkpoint's 8 executed actions per chunk: 12 steps are
+    2 chunks at 8, 3 at 4 and 12 at 1; outside 1..horizon it is refused."""
+    from click.testing import CliRunner
+
+    from geohat_data.training import evaluate
+    from geohat_data.training.cli import evaluate_cmd
+
+    kw = {"episodes": 1, "runs": 1, "max_steps": 12, "workers": 0, "progress": False}
+    counts = {}
+    for n in (None, 4, 1):
+        report = evaluate(run.checkpoint, TASK, n_action_steps=n, **kw)
+        assert report.results[0].steps == 12  # no success in 12 steps: every chunk is counted
+        counts[n] = report.predictions
+        assert report.policy["n_action_steps"] == (n or 8)
+    assert counts == {None: 2, 4: 3, 1: 12}
+    with pytest.raises(ValueError, match="execute 1..16"):
+        evaluate(run.checkpoint, TASK, n_action_steps=17, **kw)
+    out = CliRunner().invoke(
+        evaluate_cmd,
+        ["--checkpoint", run.checkpoint, "--task", TASK, "--n-action-steps", "0",
+         "--episodes", "1", "--runs", "1", "--workers", "0", "--no-progress"],
+    )  # fmt: skip
+    assert out.exit_code == 2 and "execute 1..16" in out.output
+
+
 def test_evaluate_end_to_end_on_a_builtin_task(run: Any, tmp_path: Path) -> None:
     from click.testing import CliRunner
 

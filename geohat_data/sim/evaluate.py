@@ -85,6 +85,7 @@ class EvalReport:
     env_steps: int = 0
     wall_s: float = 0.0
     predict_ms: float | None = None
+    predictions: int = 0  # policy calls that predicted a chunk (per env batch)
     policy: dict[str, Any] = field(default_factory=dict)
     videos: list[str] = field(default_factory=list)
     # MS-HAB: the task plan split evaluated on ('val' = MS-HAB's held-out episodes).
@@ -130,6 +131,7 @@ class _RolloutConfig:
     depth_dropout: float
     video_dir: str | None
     use_ema: bool = True
+    n_action_steps: int | None = None  # None: the checkpoint's training/n_action_steps
 
 
 def _video_frame(
@@ -289,6 +291,7 @@ class EvalSession:
 
         self.cfg = cfg
         self.policy = load_policy(cfg.checkpoint, device="cpu", use_ema=cfg.use_ema)
+        set_executed_steps(self.policy, cfg.n_action_steps)
         self.env = make_env(cfg.spec)
 
     def ready(self) -> None:
@@ -356,6 +359,19 @@ def _run_with_workers(
 
 
 # ------------------------------------------------------------------------------- evaluate
+def set_executed_steps(policy: Any, n_action_steps: int | None) -> None:
+    """Execute the first `n_action_steps` of each predicted chunk instead of the checkpoint's
+    training/n_action_steps (None: keep it); ValueError unless 1 <= n <= the chunk's horizon."""
+    if n_action_steps is None:
+        return
+    if not 1 <= int(n_action_steps) <= policy.horizon:
+        raise ValueError(
+            f"n_action_steps {n_action_steps}: the policy predicts {policy.horizon} actions per "
+            f"chunk, so execute 1..{policy.horizon} of them"
+        )
+    policy.n_action_steps = int(n_action_steps)
+
+
 def task_for_policy(task: Any, policy: Any) -> Any:
     """The task as the policy observes it: a checkpoint trained with privileged extras the task
     does not record (an ablation, e.g. the object pose in the state) is evaluated on the same
@@ -417,6 +433,7 @@ def evaluate(
     allow_uneven_scenes: bool = False,
     allow_seen_seeds: bool = False,
     use_ema: bool = True,
+    n_action_steps: int | None = None,
     progress: bool = True,
     json_out: str | Path | None = None,
     ray: Any = None,
@@ -443,6 +460,8 @@ def evaluate(
             resets, as MS-HAB evaluates; success = success at some step.
         allow_uneven_scenes: MS-HAB batch sizes that cover the scenes unevenly.
         allow_seen_seeds: evaluate even if a seed was used for a training episode.
+        n_action_steps: actions executed per predicted chunk (default: the checkpoint's
+            training/n_action_steps, 8 of 16); fewer re-plans more often.
         json_out: also write the report as JSON there.
         ray: a `cluster.RayOptions`: the episodes run in Ray actors (one CPU-sim env each, by
             default one per CPU of the cluster; the checkpoint path must be readable there).
@@ -474,6 +493,7 @@ def evaluate(
             need_expert=False,
         )
     policy = load_policy(checkpoint, device=device, use_ema=use_ema)
+    set_executed_steps(policy, n_action_steps)
     spec_task = task_for_policy(spec_task, policy)
     _check_task_fits(spec_task, policy)
     policy_info = policy.describe()
@@ -496,6 +516,7 @@ def evaluate(
         depth_dropout=float(depth_dropout),
         video_dir=str(vdir) if vdir else None,
         use_ema=use_ema,
+        n_action_steps=policy.n_action_steps,
     )
     todo = [
         EvalJob(r, k, s, video=(r == 0 and k < save_videos))
@@ -561,6 +582,7 @@ def evaluate(
         env_steps=int(env_steps),
         wall_s=time.perf_counter() - t0,
         predict_ms=1000 * float(np.mean(predict_s)) if predict_s else None,
+        predictions=len(predict_s),
         policy=policy_info,
         videos=[r.video for r in results if r.video],
     )

@@ -269,6 +269,13 @@ def train_cmd(
     help="Test-time fraction of depth pixels dropped in random regions (paper: 0.1, 0.2, 0.5).",
 )
 @click.option(
+    "--n-action-steps",
+    type=int,
+    default=None,
+    help="Actions executed per predicted chunk (default: the checkpoint's "
+    "training/n_action_steps, 8 of 16).",
+)
+@click.option(
     "--save-videos",
     type=int,
     default=0,
@@ -317,6 +324,7 @@ def evaluate_cmd(
     max_steps: int | None,
     depth_noise_mm: float,
     depth_dropout: float,
+    n_action_steps: int | None,
     save_videos: int,
     video_dir: Path | None,
     workers: int | None,
@@ -352,7 +360,7 @@ def evaluate_cmd(
             episodes=episodes, runs=runs,
             seed_offset=EVAL_SEED_OFFSET if seed_offset is None else seed_offset,
             depth_noise_mm=depth_noise_mm, depth_dropout=depth_dropout, max_steps=max_steps,
-            workers=workers, num_envs=num_envs, device=device, sim_backend=sim_backend,
+            n_action_steps=n_action_steps, workers=workers, num_envs=num_envs, device=device, sim_backend=sim_backend,
             asset_dir=asset_dir, checkpoint_root=checkpoint_root, split=split,
             allow_uneven_scenes=allow_uneven_scenes, allow_seen_seeds=allow_seen_seeds,
             progress=not no_progress, ray=ray_opts,
@@ -393,6 +401,7 @@ def evaluate_cmd(
             seed_offset=EVAL_SEED_OFFSET if seed_offset is None else seed_offset,
             depth_noise_mm=depth_noise_mm,
             depth_dropout=depth_dropout,
+            n_action_steps=n_action_steps,
             save_videos=save_videos,
             video_dir=video_dir,
             max_steps=max_steps,
