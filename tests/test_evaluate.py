@@ -151,6 +151,12 @@ def test_fewer_executed_steps_replan_more_often(run: Any) -> None:
     assert counts == {None: 2, 4: 3, 1: 12}
     with pytest.raises(ValueError, match="execute 1..16"):
         evaluate(run.checkpoint, TASK, n_action_steps=17, **kw)
+    # The starting-noise scale is recorded in the report (and runs through a worker process).
+    assert evaluate(run.checkpoint, TASK, **kw).policy["noise_scale"] == 1.0
+    cold = evaluate(run.checkpoint, TASK, noise_scale=0.0, **(kw | {"workers": 1}))
+    assert cold.policy["noise_scale"] == 0.0 and cold.predictions == 2
+    with pytest.raises(ValueError, match="noise_scale"):
+        evaluate(run.checkpoint, TASK, noise_scale=-1.0, **kw)
     out = CliRunner().invoke(
         evaluate_cmd,
         ["--checkpoint", run.checkpoint, "--task", TASK, "--n-action-steps", "0",

@@ -176,6 +176,17 @@ def test_predict_action_shapes_determinism_and_cache_equivalence(
     assert cached["action_arm"].abs().max() <= 1.0 + 1e-6
     other = policy.predict_action(obs, generator=torch.Generator().manual_seed(8))
     assert not torch.allclose(other["action_arm"], cached["action_arm"])
+    # noise_scale 0 starts every chunk from zero: one chunk per observation whatever the draws;
+    # a scale between gives a chunk between that and the sampled one's spread.
+    zero = [
+        policy.predict_action(obs, generator=torch.Generator().manual_seed(k), noise_scale=0.0)
+        for k in (7, 8)
+    ]
+    torch.testing.assert_close(zero[0]["action_arm"], zero[1]["action_arm"])
+    torch.testing.assert_close(zero[0]["action_base"], zero[1]["action_base"])
+    assert not torch.allclose(zero[0]["action_arm"], cached["action_arm"])
+    half = policy.predict_action(obs, generator=torch.Generator().manual_seed(7), noise_scale=0.5)
+    assert not torch.allclose(half["action_arm"], cached["action_arm"])
 
 
 def test_geometry_is_used_only_when_configured(

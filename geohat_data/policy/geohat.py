@@ -361,15 +361,18 @@ class GeoHATPolicy(nn.Module):
         obs: Mapping[str, Any],
         generator: torch.Generator | None = None,
         cache: bool = True,
+        noise_scale: float = 1.0,
     ) -> dict[str, torch.Tensor]:
         """DDIM sampling of normalized action chunks: {"action_arm": (B, H, arm), "action_base":
-        (B, H, base)} in float32. Starts from N(0, I) drawn from `generator` (arm, then base).
+        (B, H, base)} in float32. Starts from N(0, I) drawn from `generator` (arm, then base),
+        times `noise_scale` (1: the trained sampler; below 1 a lower-temperature start, 0 one
+        deterministic chunk per observation; the same draws are consumed at any scale).
         Dropout follows the module's mode: call eval() first for deterministic actions."""
         ctx = self.decoder_context(obs)
         device = ctx.state_emb.device
         B = ctx.state_emb.shape[0]
-        arm = _randn((B, self.horizon, self.arm_dim), generator, device)
-        base = _randn((B, self.horizon, self.base_dim), generator, device)
+        arm = _randn((B, self.horizon, self.arm_dim), generator, device) * noise_scale
+        base = _randn((B, self.horizon, self.base_dim), generator, device) * noise_scale
         for i, t in enumerate(self.diffusion.inference_timesteps):
             if not cache and i > 0:
                 ctx = self.decoder_context(obs)

@@ -132,6 +132,7 @@ class _RolloutConfig:
     video_dir: str | None
     use_ema: bool = True
     n_action_steps: int | None = None  # None: the checkpoint's training/n_action_steps
+    noise_scale: float = 1.0
 
 
 def _video_frame(
@@ -291,7 +292,7 @@ class EvalSession:
 
         self.cfg = cfg
         self.policy = load_policy(cfg.checkpoint, device="cpu", use_ema=cfg.use_ema)
-        set_executed_steps(self.policy, cfg.n_action_steps)
+        configure_sampling(self.policy, cfg.n_action_steps, cfg.noise_scale)
         self.env = make_env(cfg.spec)
 
     def ready(self) -> None:
@@ -359,17 +360,22 @@ def _run_with_workers(
 
 
 # ------------------------------------------------------------------------------- evaluate
-def set_executed_steps(policy: Any, n_action_steps: int | None) -> None:
+def configure_sampling(
+    policy: Any, n_action_steps: int | None = None, noise_scale: float = 1.0
+) -> None:
     """Execute the first `n_action_steps` of each predicted chunk instead of the checkpoint's
-    training/n_action_steps (None: keep it); ValueError unless 1 <= n <= the chunk's horizon."""
-    if n_action_steps is None:
-        return
-    if not 1 <= int(n_action_steps) <= policy.horizon:
-        raise ValueError(
-            f"n_action_steps {n_action_steps}: the policy predicts {policy.horizon} actions per "
-            f"chunk, so execute 1..{policy.horizon} of them"
-        )
-    policy.n_action_steps = int(n_action_steps)
+    training/n_action_steps (None: keep it), sampling from `noise_scale` x the starting noise;
+    ValueError unless 1 <= n <= the chunk's horizon and noise_scale >= 0."""
+    if n_action_steps is not None:
+        if not 1 <= int(n_action_steps) <= policy.horizon:
+            raise ValueError(
+                f"n_action_steps {n_action_steps}: the policy predicts {policy.horizon} actions "
+                f"per chunk, so execute 1..{policy.horizon} of them"
+            )
+        policy.n_action_steps = int(n_action_steps)
+    if not noise_scale >= 0:
+        raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
+    policy.noise_scale = float(noise_scale)
 
 
 def task_for_policy(task: Any, policy: Any) -> Any:
@@ -434,6 +440,7 @@ def evaluate(
     allow_seen_seeds: bool = False,
     use_ema: bool = True,
     n_action_steps: int | None = None,
+    noise_scale: float = 1.0,
     progress: bool = True,
     json_out: str | Path | None = None,
     ray: Any = None,
@@ -462,6 +469,8 @@ def evaluate(
         allow_seen_seeds: evaluate even if a seed was used for a training episode.
         n_action_steps: actions executed per predicted chunk (default: the checkpoint's
             training/n_action_steps, 8 of 16); fewer re-plans more often.
+        noise_scale: scale of the sampler's starting noise (1: as trained; 0: the one
+            deterministic chunk an observation gives).
         json_out: also write the report as JSON there.
         ray: a `cluster.RayOptions`: the episodes run in Ray actors (one CPU-sim env each, by
             default one per CPU of the cluster; the checkpoint path must be readable there).
@@ -493,7 +502,7 @@ def evaluate(
             need_expert=False,
         )
     policy = load_policy(checkpoint, device=device, use_ema=use_ema)
-    set_executed_steps(policy, n_action_steps)
+    configure_sampling(policy, n_action_steps, noise_scale)
     spec_task = task_for_policy(spec_task, policy)
     _check_task_fits(spec_task, policy)
     policy_info = policy.describe()
@@ -517,6 +526,7 @@ def evaluate(
         video_dir=str(vdir) if vdir else None,
         use_ema=use_ema,
         n_action_steps=policy.n_action_steps,
+        noise_scale=policy.noise_scale,
     )
     todo = [
         EvalJob(r, k, s, video=(r == 0 and k < save_videos))

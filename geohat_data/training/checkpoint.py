@@ -154,6 +154,8 @@ class RunnablePolicy:
         self.camera_names = list(self.run.camera_names)
         self.horizon = self.run.horizon
         self.n_action_steps = self.run.n_action_steps
+        # Scale of the sampler's starting noise (GeoHATPolicy.predict_action's noise_scale).
+        self.noise_scale = 1.0
         self.crop_size = self.run.crop_size
         self.rgb_dtype = self.run.rgb_dtype
         bounds = self.embodiment.spec["action"].get("bounds")
@@ -181,6 +183,7 @@ class RunnablePolicy:
             "cameras": self.camera_names,
             "horizon": self.horizon,
             "n_action_steps": self.n_action_steps,
+            "noise_scale": self.noise_scale,
             "geometry": self.run.model.geometry.input,
             "fusion": self.run.model.fusion,
             "datasets": [
@@ -307,8 +310,10 @@ class RunnablePolicy:
         batch = self.policy_input(obs, rows=rows, rngs=rngs)
         if self.device.type == "cuda":
             with torch.autocast("cuda", dtype=torch.bfloat16):
-                return self.policy.predict_action(batch, generator=generator)
-        return self.policy.predict_action(batch, generator=generator)
+                return self.policy.predict_action(
+                    batch, generator=generator, noise_scale=self.noise_scale
+                )
+        return self.policy.predict_action(batch, generator=generator, noise_scale=self.noise_scale)
 
     def predict_chunk(
         self,

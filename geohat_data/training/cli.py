@@ -276,6 +276,14 @@ def train_cmd(
     "training/n_action_steps, 8 of 16).",
 )
 @click.option(
+    "--noise-scale",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Scale of the sampler's starting noise: 1 samples as trained, 0 gives one "
+    "deterministic chunk per observation.",
+)
+@click.option(
     "--save-videos",
     type=int,
     default=0,
@@ -325,6 +333,7 @@ def evaluate_cmd(
     depth_noise_mm: float,
     depth_dropout: float,
     n_action_steps: int | None,
+    noise_scale: float,
     save_videos: int,
     video_dir: Path | None,
     workers: int | None,
@@ -360,7 +369,7 @@ def evaluate_cmd(
             episodes=episodes, runs=runs,
             seed_offset=EVAL_SEED_OFFSET if seed_offset is None else seed_offset,
             depth_noise_mm=depth_noise_mm, depth_dropout=depth_dropout, max_steps=max_steps,
-            n_action_steps=n_action_steps, workers=workers, num_envs=num_envs, device=device, sim_backend=sim_backend,
+            n_action_steps=n_action_steps, noise_scale=noise_scale, workers=workers, num_envs=num_envs, device=device, sim_backend=sim_backend,
             asset_dir=asset_dir, checkpoint_root=checkpoint_root, split=split,
             allow_uneven_scenes=allow_uneven_scenes, allow_seen_seeds=allow_seen_seeds,
             progress=not no_progress, ray=ray_opts,
@@ -402,6 +411,7 @@ def evaluate_cmd(
             depth_noise_mm=depth_noise_mm,
             depth_dropout=depth_dropout,
             n_action_steps=n_action_steps,
+            noise_scale=noise_scale,
             save_videos=save_videos,
             video_dir=video_dir,
             max_steps=max_steps,
