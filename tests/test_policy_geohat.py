@@ -177,7 +177,7 @@ def test_predict_action_shapes_determinism_and_cache_equivalence(
     other = policy.predict_action(obs, generator=torch.Generator().manual_seed(8))
     assert not torch.allclose(other["action_arm"], cached["action_arm"])
     # noise_scale 0 starts every chunk from zero: one chunk per observation whatever the draws;
-    # a scale between gives a chunk between that and the sampled one's spread.
+    # another scale gives another chunk from the same draws.
     zero = [
         policy.predict_action(obs, generator=torch.Generator().manual_seed(k), noise_scale=0.0)
         for k in (7, 8)
