@@ -160,6 +160,7 @@ def evaluate_diagnosed(
         EVAL_SEED_OFFSET,
         EvalJob,
         _RolloutConfig,
+        configure_sampling,
         eval_seeds,
         run_policy_rollouts,
         task_for_policy,
@@ -171,8 +172,7 @@ def evaluate_diagnosed(
     policy = load_policy(checkpoint, device="cpu", use_ema=use_ema)
     task = task_for_policy(get_task(task_name), policy)
     spec = rollout_spec_for_task(task)
-    if n_action_steps is not None:
-        policy.n_action_steps = int(n_action_steps)
+    configure_sampling(policy, n_action_steps)
     seeds = eval_seeds(runs, episodes, EVAL_SEED_OFFSET if seed_offset is None else seed_offset)
     todo = [EvalJob(r, k, s) for r, run in enumerate(seeds) for k, s in enumerate(run)]
     cfg = _RolloutConfig(

@@ -13,6 +13,7 @@ Everything but the tensors is plain data, so the file loads with `torch.load(wei
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -308,12 +309,15 @@ class RunnablePolicy:
     ) -> dict[str, Any]:
         """{"action_arm", "action_base"} in [-1, 1], (B, H, .), as the policy predicts them."""
         batch = self.policy_input(obs, rows=rows, rngs=rngs)
-        if self.device.type == "cuda":
-            with torch.autocast("cuda", dtype=torch.bfloat16):
-                return self.policy.predict_action(
-                    batch, generator=generator, noise_scale=self.noise_scale
-                )
-        return self.policy.predict_action(batch, generator=generator, noise_scale=self.noise_scale)
+        precision = (
+            torch.autocast("cuda", dtype=torch.bfloat16)
+            if self.device.type == "cuda"
+            else contextlib.nullcontext()
+        )
+        with precision:
+            return self.policy.predict_action(
+                batch, generator=generator, noise_scale=self.noise_scale
+            )
 
     def predict_chunk(
         self,
