@@ -13,6 +13,8 @@ Sample layout (one sample; `get_batch` returns the same with a leading batch axi
         "is_pad":         (H,) bool, True where the chunk runs past the episode's end,
         "episode":        () int64, global episode id (distinct across pooled stores),
         "step":           () int64, step t within that episode,
+        "aux_target":     (K,) float32 in [-1, 1], only with `aux_state`: state entries taken
+                          out of "state" (see DatasetConfig), a training-only target,
     }
 
 C is `crop_size` (126 = 9 x 9 DINOv2 patches), H the horizon, cam a camera name. Everything is a
@@ -27,6 +29,7 @@ advances the epoch on every pass and sends it along with each index batch.
 from __future__ import annotations
 
 import math
+import re
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields, replace
@@ -38,7 +41,7 @@ import torch
 from torch.utils.data import Dataset, Sampler, get_worker_info
 
 from geohat_data.crops import CROP_SIZE, sample_crop_offsets
-from geohat_data.embodiment import Embodiment
+from geohat_data.embodiment import Embodiment, state_composition
 from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, perturb_pointmap
 from geohat_data.loader import GeoHATLoader
 from geohat_data.normalize import (
@@ -82,7 +85,11 @@ class DatasetConfig:
     perturbations. cameras: subset of camera names (None: all of the first store's). cache:
     "ram" loads the split's rows into process memory (inherited by forked workers); "mmap"
     writes whole-store .npy files once under `cache_dir` (default $GEOHAT_CACHE_DIR or
-    ~/.cache/geohat_data) and memory-maps them (store/cache.py).
+    ~/.cache/geohat_data) and memory-maps them (store/cache.py). aux_state: state names, or
+    privileged extras (all their `<extra>_<i>` dims), served as "aux_target" instead of in
+    "state": every extra they touch leaves the state whole, so a policy trained on it is given
+    only what it observes, and the target (e.g. obj_pose_wrt_base_0..2, the object position)
+    trains an auxiliary head.
     """
 
     horizon: int = 16
@@ -98,6 +105,7 @@ class DatasetConfig:
     cameras: tuple[str, ...] | None = None
     cache: Literal["ram", "mmap"] = "ram"
     cache_dir: str | None = None
+    aux_state: tuple[str, ...] = ()
 
     # The knobs a training config's `training` section sets (pipelines/train/*.yaml).
     TRAINING_KEYS = (
@@ -109,6 +117,7 @@ class DatasetConfig:
         "seed",
         "depth_noise_sigma_mm",
         "depth_dropout_fraction",
+        "aux_state",
     )
 
     def __post_init__(self) -> None:
@@ -124,6 +133,8 @@ class DatasetConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.cameras is not None and not isinstance(self.cameras, tuple):
             object.__setattr__(self, "cameras", tuple(self.cameras))
+        if not isinstance(self.aux_state, tuple):
+            object.__setattr__(self, "aux_state", tuple(self.aux_state or ()))
         if self.cache_dir is not None and not isinstance(self.cache_dir, str):
             object.__setattr__(self, "cache_dir", str(self.cache_dir))
 
@@ -149,7 +160,43 @@ class DatasetConfig:
         """The TRAINING_KEYS values (as a training section holds them)."""
         out = {k: getattr(self, k) for k in self.TRAINING_KEYS}
         out["cameras"] = list(self.cameras) if self.cameras is not None else None
+        out["aux_state"] = list(self.aux_state)
         return out
+
+
+def aux_state_columns(
+    state_names: Sequence[str], entries: Sequence[str]
+) -> tuple[list[int], list[int]]:
+    """(target columns, policy-state columns) of a state with these names for `aux_state`
+    entries (a state name, or a privileged extra meaning all its dims). Targets must lie in
+    privileged extras, and each extra they touch is left out of the policy state whole."""
+    names = list(state_names)
+    terms, extras = state_composition(names)
+    extra_of = {n: e for e in extras for n in names if re.fullmatch(rf"{re.escape(e)}_\d+", n)}
+    targets: list[int] = []
+    for entry in entries:
+        cols = (
+            [names.index(entry)]
+            if entry in names
+            else [i for i, n in enumerate(names) if extra_of.get(n) == entry]
+        )
+        if not cols:
+            raise ValueError(
+                f"aux_state entry {entry!r} is neither a state name nor a privileged extra of "
+                f"the store's state (extras: {extras}; state terms {terms} cannot be targets)"
+            )
+        for i in cols:
+            if names[i] not in extra_of:
+                raise ValueError(
+                    f"aux_state entry {entry!r}: {names[i]!r} belongs to a state term, not a "
+                    f"privileged extra; only extras can be training-only targets"
+                )
+            if i in targets:
+                raise ValueError(f"aux_state names {names[i]!r} twice")
+            targets.append(i)
+    dropped = {extra_of[names[i]] for i in targets}
+    kept = [i for i, n in enumerate(names) if extra_of.get(n) not in dropped]
+    return targets, kept
 
 
 # -------------------------------------------------------------------------------- helpers
@@ -247,9 +294,19 @@ class GeoHATDataset(Dataset):
         self.max_depth_m = float(pm_attrs.get("valid_depth_m", [0.0, MAX_DEPTH_M])[1])
 
         pooled = pool_stats([s.stats() for s in stores])
-        self.state_normalizer = Normalizer(
-            pooled["state"]["min"], pooled["state"]["max"], self.embodiment.state_names
-        )
+        smin = np.asarray(pooled["state"]["min"], dtype=np.float64)
+        smax = np.asarray(pooled["state"]["max"], dtype=np.float64)
+        stored_names = self.embodiment.state_names
+        self.aux_normalizer: Normalizer | None = None
+        self._state_columns: list[int] | None = None
+        self._aux_columns: list[int] = []
+        if cfg.aux_state:
+            aux, kept = aux_state_columns(stored_names, cfg.aux_state)
+            self._aux_columns, self._state_columns = aux, kept
+            self.aux_normalizer = Normalizer(smin[aux], smax[aux], [stored_names[i] for i in aux])
+            self.embodiment = self.embodiment.with_state_names([stored_names[i] for i in kept])
+            smin, smax = smin[kept], smax[kept]
+        self.state_normalizer = Normalizer(smin, smax, self.embodiment.state_names)
         self.action_normalizer = Normalizer(
             pooled["action"]["min"], pooled["action"]["max"], self.embodiment.action_names
         )
@@ -345,7 +402,14 @@ class GeoHATDataset(Dataset):
 
     def _finish_lowdim(self) -> None:
         # Normalize state and actions once; a window is then a gather plus the pad fill.
-        self._state_n = self.state_normalizer.normalize(np.asarray(self._arrays["state"]))
+        state = np.asarray(self._arrays["state"])
+        cols = self._state_columns
+        self._state_n = self.state_normalizer.normalize(state if cols is None else state[:, cols])
+        self._aux_n = (
+            None
+            if self.aux_normalizer is None
+            else self.aux_normalizer.normalize(state[:, self._aux_columns])
+        )
         self._action_n = self.action_normalizer.normalize(np.asarray(self._arrays["action"]))
         self._hold = self.embodiment.hold_mask
         # Padding is defined in raw space (0 = no motion for deltas/velocities, hold the last
@@ -385,7 +449,13 @@ class GeoHATDataset(Dataset):
             "arm_dims": list(self.arm_dims),
             "base_dims": list(self.base_dims),
             "embodiment": self.embodiment.to_attrs(),
+            **({"aux": self.aux_normalizer.to_dict()} if self.aux_normalizer is not None else {}),
         }
+
+    @property
+    def aux_dim(self) -> int:
+        """Size K of "aux_target" (0 without `aux_state`)."""
+        return len(self._aux_columns)
 
     def episode_source(self, episode: int) -> tuple[Path, int]:
         """(store path, episode index within that store) of a global episode id."""
@@ -472,6 +542,7 @@ class GeoHATDataset(Dataset):
         preallocated `out` must hold."""
         b, c, h = int(batch_size), self.crop_size, self.horizon
         rgb = torch.float32 if self.rgb_dtype == "float32" else torch.uint8
+        aux = {"aux_target": ((b, self.aux_dim), torch.float32)} if self.aux_dim else {}
         return {
             "rgb": {cam: ((b, 3, c, c), rgb) for cam in self.cameras},
             "pointmap": {cam: ((b, c, c, 3), torch.float32) for cam in self.cameras},
@@ -482,6 +553,7 @@ class GeoHATDataset(Dataset):
             "is_pad": ((b, h), torch.bool),
             "episode": ((b,), torch.int64),
             "step": ((b,), torch.int64),
+            **aux,
         }
 
     def get_batch(
@@ -576,7 +648,7 @@ class GeoHATDataset(Dataset):
                 self._perturb(p.numpy(), v.numpy(), idx, epoch, ci)
             rgb[cam], pm[cam], valid[cam] = im, p, v
 
-        return {
+        batch = {
             "rgb": rgb,
             "pointmap": pm,
             "pointmap_valid": valid,
@@ -587,6 +659,9 @@ class GeoHATDataset(Dataset):
             "episode": put(self._sample_episode[idx], torch.int64, "episode"),
             "step": put(self._sample_step[idx], torch.int64, "step"),
         }
+        if self._aux_n is not None:
+            batch["aux_target"] = put(self._aux_n[rows], torch.float32, "aux_target")
+        return batch
 
     def _perturb(
         self, pm: np.ndarray, valid: np.ndarray, idx: np.ndarray, epoch: int, cam: int

@@ -378,6 +378,40 @@ def test_other_embodiment_alone(stores: dict) -> None:
     assert ds.unnormalize_action(b["action_arm"], b["action_base"]).shape == (5, 4, 9)
 
 
+def test_aux_state_serves_an_extra_as_a_target_and_leaves_it_out_of_the_state(
+    tmp_path: Path, emb: Embodiment
+) -> None:
+    """aux_state moves privileged-extra columns from "state" to "aux_target" (normalized as
+    before): the whole extra leaves the state, and its names, the normalizers and the batch
+    layout follow; state terms and unknown names are refused by name."""
+    pose = [f"obj_pose_wrt_base_{i}" for i in range(7)]
+    recorded = emb.with_state_names([*emb.state_names, *pose])
+    path = _write(tmp_path / "pose.zarr", recorded, (20, 9), 0)
+    full = GeoHATDataset(path, split="all", horizon=H)
+    ds = GeoHATDataset(path, split="all", horizon=H, aux_state=pose[:3])
+    assert full.embodiment.state_names == recorded.state_names
+    assert ds.embodiment.state_names == emb.state_names and ds.aux_dim == 3
+    assert ds.normalizers_dict()["aux"]["names"] == pose[:3]
+    idx = np.arange(len(ds))
+    fb, b = full.get_batch(idx), ds.get_batch(idx)
+    assert "aux_target" not in fb and full.aux_dim == 0
+    assert torch.equal(b["state"], fb["state"][:, : emb.state_dim])
+    assert torch.equal(b["aux_target"], fb["state"][:, emb.state_dim : emb.state_dim + 3])
+    assert ds.batch_layout(4)["aux_target"] == ((4, 3), torch.float32)
+    loader = make_loader(ds, 8, shuffle=False, num_workers=1)
+    try:
+        first = next(iter(loader))
+    finally:
+        loader.close()
+    assert torch.equal(first["aux_target"], b["aux_target"][:8])
+
+    assert GeoHATDataset(path, split="all", horizon=H, aux_state=["obj_pose_wrt_base"]).aux_dim == 7
+    with pytest.raises(ValueError, match="'qpos.*state term"):
+        GeoHATDataset(path, split="all", aux_state=[emb.state_names[0]])
+    with pytest.raises(ValueError, match="'nope' is neither"):
+        GeoHATDataset(path, split="all", aux_state=["nope"])
+
+
 # ------------------------------------------------------------------------- batched access
 def _squeeze(tree: dict) -> dict:
     return {k: _squeeze(v) if isinstance(v, dict) else v[0] for k, v in tree.items()}

@@ -304,3 +304,67 @@ def test_tiny_config_overfits_a_fixed_batch(dataset: GeoHATDataset, batch: dict[
     err_arm = (acts["action_arm"] - batch["action_arm"]).abs()[real].mean()
     spread = (batch["action_arm"] - batch["action_arm"][real].mean(0)).abs()[real].mean()
     assert err_arm < 0.5 * spread
+
+
+def _aux_batch(batch: dict[str, Any]) -> dict[str, Any]:
+    """The batch with a 2-dim target a policy can only get from its images: each sample's mean
+    red and blue of the head view, spread over [-1, 1]."""
+    rgb = batch["rgb"]["head"].float() / 255.0
+    means = rgb[:, [0, 2]].mean(dim=(2, 3))
+    lo, hi = means.min(0).values, means.max(0).values
+    return {**batch, "aux_target": 2 * (means - lo) / (hi - lo).clamp(min=1e-6) - 1}
+
+
+@pytest.mark.parametrize("feed", [False, True])
+def test_auxiliary_head_trains_on_its_targets_and_feeds_the_decoder_when_asked(
+    dataset: GeoHATDataset, batch: dict[str, Any], feed: bool
+) -> None:
+    """With aux targets the loss adds weight x the head's MSE, which training drives down; the
+    prediction conditions the decoder only with feed_decoder, and a batch without targets is
+    refused by name."""
+    cfg = tiny_cfg(**{"model.auxiliary.weight": 0.5, "model.auxiliary.feed_decoder": feed})
+    torch.manual_seed(0)
+    policy = GeoHATPolicy(
+        cfg,
+        dataset.embodiment.state_dim,
+        len(dataset.arm_dims),
+        len(dataset.base_dims),
+        camera_names=tuple(dataset.cameras),
+        horizon=dataset.horizon,
+        aux_dim=2,
+    )
+    aux_batch = _aux_batch(batch)
+    out = loss_with_seed(policy, aux_batch)
+    torch.testing.assert_close(
+        out["loss"], out["loss_arm"] + out["loss_base"] + 0.5 * out["loss_aux"]
+    )
+    with pytest.raises(ValueError, match="aux_target"):
+        policy.compute_loss(batch)
+    assert policy.predict_aux(obs_of(batch)).shape == (len(batch["state"]), 2)
+    state_in = policy.decoder.state_embed[0].in_features
+    assert state_in == dataset.embodiment.state_dim + (2 if feed else 0)
+
+    opt = torch.optim.AdamW(policy.trainable_parameters(), lr=3e-3, weight_decay=0.0)
+    first = None
+    for step in range(60):
+        out = policy.compute_loss(aux_batch)
+        first = out["loss_aux"].item() if step == 0 else first
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    assert out["loss_aux"].item() < first / 3, (first, out["loss_aux"].item())
+
+    # The head's weights change the sampled actions only when its prediction is fed (checked
+    # after training: the decoder's zero-initialized output layer predicts 0 for any input).
+    policy.eval()
+    gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    before = policy.predict_action(obs_of(batch), generator=gen())["action_arm"]
+    with torch.no_grad():
+        policy.aux_head.mlp[-1].bias.add_(3.0)
+    after = policy.predict_action(obs_of(batch), generator=gen())["action_arm"]
+    assert before.abs().max() > 0
+    assert torch.equal(before, after) != feed
+
+    rebuilt = GeoHATPolicy.from_init_args(copy.deepcopy(policy.init_args()))
+    assert rebuilt.aux_dim == 2 and rebuilt.feeds_aux == feed
+    rebuilt.load_state_dict(policy.state_dict(), strict=True)

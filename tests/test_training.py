@@ -190,6 +190,54 @@ def test_checkpoint_round_trips_into_a_runnable_policy(
     np.testing.assert_allclose(chunk, np.clip(expected_raw, -1, 1), atol=1e-6)
 
 
+def test_auxiliary_targets_train_a_head_and_stay_out_of_the_policys_state(
+    tmp_path: Path,
+) -> None:
+    """A store recording the object pose trains, with training.aux_state, a policy whose state
+    leaves the pose out: the auxiliary loss is logged and falls, the checkpoint rebuilds the
+    head (fed to the decoder), and the task that records the pose evaluates it in a real env
+    with the policy's own smaller state."""
+    from geohat_data.sim.collector import collect, rollout_spec_for_task
+    from geohat_data.sim.evaluate import evaluate
+    from geohat_data.sim.tasks import get_task
+    from geohat_data.training import load_policy, train
+    from geohat_data.training.train import read_metrics
+
+    task = get_task(TASK)
+    recorded = task.replace(state={"privileged_extras": ["obj_pose_wrt_base"]})
+    store = tmp_path / "pose.zarr"
+    report = collect(rollout_spec_for_task(recorded), store, episodes=1, workers=0, progress=False)
+    assert report.committed == 1, report.summary()
+    pose = [f"obj_pose_wrt_base_{i}" for i in range(3)]
+    result = train(
+        store,
+        CONFIG,
+        tmp_path / "run",
+        max_steps=60,
+        batch_size=16,
+        num_workers=0,
+        progress=False,
+        overrides={
+            **FAST,
+            "training.val_fraction": 0.0,
+            "training.log_every_steps": 5,
+            "training.aux_state": pose,
+            "model.auxiliary.feed_decoder": True,
+        },
+    )
+    aux = [v for _, v in read_metrics(tmp_path / "run")["train/loss_aux"]]
+    assert len(aux) >= 10 and np.mean(aux[-3:]) < np.mean(aux[:3]) / 2, aux
+
+    runnable = load_policy(result.checkpoint, device="cpu")
+    assert list(runnable.state_names) == list(task.state_names)
+    assert runnable.policy.aux_dim == 3 and runnable.policy.feeds_aux
+    assert runnable.meta["normalizers"]["aux"]["names"] == pose
+    ev = evaluate(
+        result.checkpoint, recorded, episodes=1, runs=1, workers=0, max_steps=20, progress=False
+    )
+    assert len(ev.results) == 1 and ev.predictions >= 2
+
+
 def test_receding_horizon_predicts_every_n_action_steps(
     overfit_run: dict[str, Any], store: Path
 ) -> None:

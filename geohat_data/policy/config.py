@@ -90,6 +90,18 @@ class LossConfig:
 
 
 @dataclass
+class AuxiliaryConfig:
+    """The auxiliary head, built when the run has targets (training.aux_state): attention
+    pooling over the fused visual tokens -> the K targets, trained with weight * MSE beside the
+    diffusion loss (not in the paper: it makes the encoder find what the targets locate, e.g.
+    the object). feed_decoder: the prediction joins the state condition of the decoder (at
+    inference too), so the decoder is told what the head sees."""
+
+    weight: float = 1.0
+    feed_decoder: bool = False
+
+
+@dataclass
 class PolicyConfig:
     """Every size and switch of GeoHATPolicy; `from_dict` / `to_dict` map to a YAML model section."""
 
@@ -101,6 +113,7 @@ class PolicyConfig:
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    auxiliary: AuxiliaryConfig = field(default_factory=AuxiliaryConfig)
 
     def __post_init__(self) -> None:
         # Constraints between keys, which the schema cannot express.

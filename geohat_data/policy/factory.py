@@ -14,7 +14,11 @@ def _make_geohat(meta: Any, load_pretrained: bool) -> Any:
     from geohat_data.policy.geohat import GeoHATPolicy
 
     args = (meta.model, meta.state_dim, meta.arm_dim, meta.base_dim)
-    kwargs = {"camera_names": tuple(meta.camera_names), "horizon": meta.horizon}
+    kwargs = {
+        "camera_names": tuple(meta.camera_names),
+        "horizon": meta.horizon,
+        "aux_dim": meta.aux_dim,
+    }
     if load_pretrained:
         return GeoHATPolicy(*args, **kwargs, load_pretrained=True)
     # Restoring: the state dict holds the backbone, so the policy's "no weights given" warning

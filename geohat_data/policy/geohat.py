@@ -3,7 +3,8 @@
 Inputs are GeoHATDataset's batch format (see geohat_data/dataset.py): per camera `rgb`
 (B, 3, C, C) uint8 or float in [0, 1], `pointmap` (B, C, C, 3), `pointmap_valid` (B, C, C);
 `state` (B, S) normalized; for training `action_arm` (B, H, arm), `action_base` (B, H, base)
-normalized to [-1, 1] and `is_pad` (B, H). Outputs are normalized actions; unnormalizing is the
+normalized to [-1, 1], `is_pad` (B, H) and, for a policy with an auxiliary head, `aux_target`
+(B, K). Outputs are normalized actions; unnormalizing is the
 caller's (the dataset's normalizers travel with a checkpoint).
 
 Per control step, everything that does not depend on the noisy actions (ViT, Fourier encoder,
@@ -22,6 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from geohat_data.policy.auxiliary import AuxiliaryHead
 from geohat_data.policy.config import PolicyConfig
 from geohat_data.policy.decoder import DecoderContext, HybridWholeBodyDecoder
 from geohat_data.policy.diffusion import DiffusionSchedules
@@ -44,6 +46,8 @@ class GeoHATPolicy(nn.Module):
         state_dim: proprio size S. arm_dim, base_dim: action subspace sizes.
         camera_names: views, in token order (each gives N patch tokens, 2N with concatenation).
         horizon: action chunk length H.
+        aux_dim: K training-only targets of the auxiliary head (0: no head); with
+            `cfg.auxiliary.feed_decoder` its prediction also conditions the decoder.
         load_pretrained: load `cfg.vision.weights` if set (False when restoring a checkpoint,
             which already holds the backbone).
     """
@@ -57,6 +61,7 @@ class GeoHATPolicy(nn.Module):
         camera_names: Sequence[str] = ("head", "wrist"),
         horizon: int = 16,
         *,
+        aux_dim: int = 0,
         load_pretrained: bool = True,
     ) -> None:
         super().__init__()
@@ -70,6 +75,8 @@ class GeoHATPolicy(nn.Module):
         self.base_dim = int(base_dim)
         self.camera_names = tuple(camera_names)
         self.horizon = int(horizon)
+        self.aux_dim = int(aux_dim)
+        self.feeds_aux = self.aux_dim > 0 and cfg.auxiliary.feed_decoder
         d, v = cfg.hidden_dim, cfg.vision
 
         self.backbone = DinoVisionTransformer(
@@ -102,11 +109,12 @@ class GeoHATPolicy(nn.Module):
             else None
         )
         dc = cfg.decoder
+        self.aux_head = AuxiliaryHead(d, self.aux_dim, dc.num_heads) if self.aux_dim else None
         self.decoder = HybridWholeBodyDecoder(
             d,
             self.arm_dim,
             self.base_dim,
-            self.state_dim,
+            self.state_dim + (self.aux_dim if self.feeds_aux else 0),
             self.horizon,
             num_blocks=dc.num_blocks,
             num_heads=dc.num_heads,
@@ -147,6 +155,7 @@ class GeoHATPolicy(nn.Module):
             "base_dim": self.base_dim,
             "camera_names": list(self.camera_names),
             "horizon": self.horizon,
+            "aux_dim": self.aux_dim,
         }
 
     @classmethod
@@ -161,6 +170,7 @@ class GeoHATPolicy(nn.Module):
             args["base_dim"],
             camera_names=args["camera_names"],
             horizon=args["horizon"],
+            aux_dim=int(args.get("aux_dim", 0)),
             load_pretrained=load_pretrained,
         )
 
@@ -187,6 +197,7 @@ class GeoHATPolicy(nn.Module):
             "fourier": n(self.fourier.parameters()) if self.fourier is not None else 0,
             "fusion": n(self.fusion.parameters()),
             "camera_embed": self.camera_embed.numel() if self.camera_embed is not None else 0,
+            "aux_head": n(self.aux_head.parameters()) if self.aux_head is not None else 0,
             "decoder": n(self.decoder.parameters()),
             "decoder_block": n(self.decoder.blocks[0].parameters())
             if len(self.decoder.blocks)
@@ -301,21 +312,39 @@ class GeoHATPolicy(nn.Module):
     def decoder_context(self, obs: Mapping[str, Any]) -> DecoderContext:
         """The observation encoded once for the decoder (visual tokens, key validity, state
         condition): what every denoising step of one prediction reuses."""
+        return self._encode(obs, with_aux=self.feeds_aux)[0]
+
+    def _encode(
+        self, obs: Mapping[str, Any], with_aux: bool
+    ) -> tuple[DecoderContext, torch.Tensor | None]:
+        """The decoder context and, when `with_aux` (and the policy has the head), the auxiliary
+        prediction (B, K)."""
         tokens, key_valid = self.encode_observation(obs)
         state = torch.as_tensor(obs["state"]).to(tokens.device).float()
         if state.ndim != 2 or state.shape[1] != self.state_dim:
             raise ValueError(f"state must be (B, {self.state_dim}), got {tuple(state.shape)}")
+        aux = self.aux_head(tokens, key_valid) if with_aux and self.aux_head is not None else None
+        cond = torch.cat([state, aux.float()], dim=1) if self.feeds_aux else state
         # All-valid keys need no mask: None lets SDPA take its unmasked path.
-        return self.decoder.prepare(tokens, None if bool(key_valid.all()) else key_valid, state)
+        mask = None if bool(key_valid.all()) else key_valid
+        return self.decoder.prepare(tokens, mask, cond), aux
+
+    def predict_aux(self, obs: Mapping[str, Any]) -> torch.Tensor:
+        """The auxiliary head's (B, K) prediction of its normalized targets."""
+        if self.aux_head is None:
+            raise ValueError("this policy has no auxiliary head (trained without aux_state)")
+        return self._encode(obs, with_aux=True)[1]
 
     # ------------------------------------------------------------------ training
     def compute_loss(
         self, batch: Mapping[str, Any], generator: torch.Generator | None = None
     ) -> dict[str, torch.Tensor]:
-        """Diffusion loss of a dataset batch: {"loss", "loss_arm", "loss_base"} (scalars).
+        """Diffusion loss of a dataset batch: {"loss", "loss_arm", "loss_base"} (scalars), and
+        "loss_aux" with an auxiliary head.
 
         Arm and base chunks are noised independently at one diffusion step per sample; padded
-        steps (is_pad) get weight 0. loss = arm_weight * loss_arm + base_weight * loss_base.
+        steps (is_pad) get weight 0. loss = arm_weight * loss_arm + base_weight * loss_base
+        (+ auxiliary.weight * loss_aux, the MSE of the head's prediction of `aux_target`).
         """
         arm0 = torch.as_tensor(batch["action_arm"]).float()
         base0 = torch.as_tensor(batch["action_base"]).float()
@@ -328,7 +357,7 @@ class GeoHATPolicy(nn.Module):
                 f"action_arm / action_base must be (B, {self.horizon}, {self.arm_dim}) / "
                 f"(B, {self.horizon}, {self.base_dim}), got {tuple(arm0.shape)} / {tuple(base0.shape)}"
             )
-        ctx = self.decoder_context(batch)
+        ctx, aux = self._encode(batch, with_aux=True)
         device = ctx.state_emb.device
         arm0, base0 = arm0.to(device), base0.to(device)
         t = self.diffusion.sample_timesteps(B, device, generator)
@@ -349,7 +378,21 @@ class GeoHATPolicy(nn.Module):
         loss_arm = _masked_mse(pred_arm, self.diffusion.target(arm0, noise_arm), weight)
         loss_base = _masked_mse(pred_base, self.diffusion.target(base0, noise_base), weight)
         loss = self.cfg.loss.arm_weight * loss_arm + self.cfg.loss.base_weight * loss_base
-        return {"loss": loss, "loss_arm": loss_arm, "loss_base": loss_base}
+        out = {"loss": loss, "loss_arm": loss_arm, "loss_base": loss_base}
+        if aux is not None:
+            if "aux_target" not in batch:
+                raise ValueError(
+                    "this policy has an auxiliary head: the batch needs 'aux_target' (a "
+                    "GeoHATDataset with the same aux_state)"
+                )
+            target = torch.as_tensor(batch["aux_target"]).to(device).float()
+            if tuple(target.shape) != (B, self.aux_dim):
+                raise ValueError(
+                    f"aux_target must be (B, {self.aux_dim}), got {tuple(target.shape)}"
+                )
+            out["loss_aux"] = (aux.float() - target).pow(2).mean()
+            out["loss"] = loss + self.cfg.auxiliary.weight * out["loss_aux"]
+        return out
 
     def forward(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         return self.compute_loss(batch)

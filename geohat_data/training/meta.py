@@ -33,7 +33,8 @@ class RunMeta:
     their int16 fixed-scale PointMap codec, applied to live PointMaps); normalizers:
     GeoHATDataset.normalizers_dict() (state / action min-max, arm_dims, base_dims, embodiment);
     datasets: per store path, task, episodes, steps and the seeds of its episodes; split: the
-    train / val split; policy: the policy class (`policy.factory.make_policy`)."""
+    train / val split; policy: the policy class (`policy.factory.make_policy`); aux_dim: the
+    training-only targets of the auxiliary head (training.aux_state; 0: none)."""
 
     model: PolicyConfig
     training: TrainingConfig
@@ -50,6 +51,7 @@ class RunMeta:
     config_name: str = ""
     description: str = ""
     policy: str = "geohat"
+    aux_dim: int = 0
 
     @property
     def horizon(self) -> int:
@@ -84,6 +86,7 @@ class RunMeta:
             "datasets": self.datasets,
             "split": self.split,
             "policy": self.policy,
+            "aux_dim": int(self.aux_dim),
         }
 
     @classmethod
@@ -113,4 +116,5 @@ class RunMeta:
             config_name=str(d.get("config_name", "")),
             description=str(d.get("description", "")),
             policy=str(d.get("policy", "geohat")),
+            aux_dim=int(d.get("aux_dim", 0)),
         )

@@ -139,6 +139,8 @@ class GeoHATLitModule(pl.LightningModule):
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=bs)
         self.log("train/loss_arm", out["loss_arm"], batch_size=bs)
         self.log("train/loss_base", out["loss_base"], batch_size=bs)
+        if "loss_aux" in out:
+            self.log("train/loss_aux", out["loss_aux"], batch_size=bs)
         return out["loss"]
 
     def optimizer_step(self, *args: Any, **kwargs: Any) -> None:
@@ -193,6 +195,8 @@ class GeoHATLitModule(pl.LightningModule):
         self.log("val/loss", out["loss"], prog_bar=True, batch_size=bs, sync_dist=True)
         self.log("val/loss_arm", out["loss_arm"], batch_size=bs, sync_dist=True)
         self.log("val/loss_base", out["loss_base"], batch_size=bs, sync_dist=True)
+        if "loss_aux" in out:
+            self.log("val/loss_aux", out["loss_aux"], batch_size=bs, sync_dist=True)
         if batch_idx < self.val_sample_batches:
             gen = torch.Generator(device=self.device).manual_seed(VAL_SEED + batch_idx)
             pred = self.policy.predict_action(batch, generator=gen)

@@ -62,6 +62,8 @@ class TrainResult:
     devices: int
     loss_history: list[tuple[int, float]] = field(default_factory=list)
     parameter_counts: dict[str, Any] = field(default_factory=dict)
+    # The auxiliary head's MSE to its targets (normalized, EMA weights); None without a head.
+    val_aux_mse: float | None = None
 
     def summary(self) -> str:
         def fmt(x: float | None) -> str:
@@ -71,7 +73,9 @@ class TrainResult:
         sps = "-" if self.samples_per_s is None else f"{self.samples_per_s:.1f}"
         return (
             f"{self.out_dir}: step {self.global_step}{resumed}; train loss {fmt(self.train_loss)}, "
-            f"val loss {fmt(self.val_loss)} (EMA), val action MSE {fmt(self.val_action_mse)}; "
+            f"val loss {fmt(self.val_loss)} (EMA), val action MSE {fmt(self.val_action_mse)}"
+            + ("" if self.val_aux_mse is None else f", val aux MSE {fmt(self.val_aux_mse)}")
+            + "; "
             f"{self.steps_this_run} steps in {self.wall_s:.0f} s, {sps} samples/s "
             f"({self.precision}, {self.devices} device(s)); checkpoint {self.checkpoint}"
         )
@@ -357,12 +361,13 @@ def train(
         # state is written here (on every rank; Lightning writes it from rank 0).
         trainer.save_checkpoint(str(last))
         train_loss = _metric(trainer, "train/loss")
-    val_loss = val_mse = None
+    val_loss = val_mse = val_aux = None
     if final_validation and dm.has_val and start_step < total_steps:
         metrics = trainer.validate(module, datamodule=dm, verbose=False)
         if metrics:
             val_loss = metrics[0].get("val/loss")
             val_mse = metrics[0].get("val/action_mse")
+            val_aux = metrics[0].get("val/loss_aux")
     steps_done = int(trainer.global_step) if start_step < total_steps else start_step
     result = TrainResult(
         out_dir=str(out),
@@ -373,6 +378,7 @@ def train(
         train_loss=train_loss,
         val_loss=None if val_loss is None else float(val_loss),
         val_action_mse=None if val_mse is None else float(val_mse),
+        val_aux_mse=None if val_aux is None else float(val_aux),
         wall_s=time.perf_counter() - t0,
         samples_per_s=monitor.samples_per_s(int(trainer.world_size)),
         precision=prec,
@@ -413,8 +419,8 @@ def read_metrics(out_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
 
 
 def write_curves(out_dir: str | Path) -> Path:
-    """<out_dir>/curves.png: train and validation losses, validation action MSE and the
-    learning rate against the step, from the run's metrics.csv files."""
+    """<out_dir>/curves.png: train and validation losses, validation action MSE (and the
+    auxiliary head's, when the run has one) and the learning rate against the step, from the run's metrics.csv files."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -423,7 +429,7 @@ def write_curves(out_dir: str | Path) -> Path:
     metrics = read_metrics(out_dir)
     panels = [
         ("loss", ["train/loss", "val/loss"], True),
-        ("val action MSE (normalized)", ["val/action_mse"], True),
+        ("val MSE (normalized)", ["val/action_mse", "val/loss_aux"], True),
         ("learning rate", [k for k in metrics if k.startswith("lr")], False),
     ]
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6))
@@ -478,6 +484,7 @@ def run_meta(
             "quant_scale": _pointmap_quant_scale(paths),
         },
         normalizers=dm.normalizers_dict(),
+        aux_dim=train_set.aux_dim,
         datasets=dm.dataset_summary(),
         split={
             "val_fraction": dm.val_fraction,
