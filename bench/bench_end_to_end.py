@@ -107,7 +107,16 @@ def _train_variant(
     )
     t = time.perf_counter()
     if args.train_devices > 1:
-        summary = _train_ddp(store, args, sets | overrides, run_dir, plan["max_steps"], batch, keep)
+        summary = _train_ddp(
+            store,
+            args,
+            sets | overrides,
+            run_dir,
+            plan["max_steps"],
+            batch,
+            keep,
+            1.2 * args.minutes,
+        )
         print(f"[{name}] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s")
         return {
             "train": summary,
@@ -141,6 +150,7 @@ def _train_ddp(
     steps: int,
     batch: int,
     keep: bool = False,
+    max_minutes: float | None = None,
 ) -> dict[str, Any]:
     """`geohat-data train` with --train-devices DDP processes on the CPU (gloo), batch / N per
     rank (the same samples per step as one process), one torch thread each; in a subprocess
@@ -162,6 +172,8 @@ def _train_ddp(
         cmd += ["--set", f"{key}={json.dumps(value)}"]
     if keep:
         cmd.append("--keep-checkpoints")
+    if max_minutes is not None:
+        cmd += ["--max-minutes", str(max_minutes)]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     subprocess.run(cmd, env=env, check=True)
     return json.loads((out_dir / "train_summary.json").read_text())
@@ -282,7 +294,8 @@ def main() -> None:
         default=[],
         metavar="NAME",
         help="Add a privileged term to the recorded state, e.g. obj_pose_wrt_base (an "
-        "ablation: it tells not seeing the object from not imitating the motion).",
+        "ablation: it tells not seeing the object from not imitating the motion); with --set "
+        "training.aux_state=[...] it is a training-only target of the auxiliary head instead.",
     )
     ap.add_argument(
         "--train-devices",

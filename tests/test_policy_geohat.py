@@ -368,3 +368,45 @@ def test_auxiliary_head_trains_on_its_targets_and_feeds_the_decoder_when_asked(
     rebuilt = GeoHATPolicy.from_init_args(copy.deepcopy(policy.init_args()))
     assert rebuilt.aux_dim == 2 and rebuilt.feeds_aux == feed
     rebuilt.load_state_dict(policy.state_dict(), strict=True)
+
+
+def test_teacher_forcing_conditions_training_steps_on_the_recorded_targets(
+    dataset: GeoHATDataset, batch: dict[str, Any]
+) -> None:
+    """With teacher forcing the decoder of a training step sees the recorded targets (the
+    head's weights leave the diffusion loss unchanged), while eval mode, as in validation and
+    inference, conditions it on the prediction."""
+    cfg = tiny_cfg(
+        **{"model.auxiliary.feed_decoder": True, "model.auxiliary.teacher_forcing": True}
+    )
+    torch.manual_seed(0)
+    policy = GeoHATPolicy(
+        cfg,
+        dataset.embodiment.state_dim,
+        len(dataset.arm_dims),
+        len(dataset.base_dims),
+        camera_names=tuple(dataset.cameras),
+        horizon=dataset.horizon,
+        aux_dim=2,
+    )
+    with torch.no_grad():  # a decoder whose output depends on its condition (zero-init: not)
+        policy.decoder.final_adaln[-1].weight.normal_(0, 0.5)
+        for out in (policy.decoder.arm_out, policy.decoder.base_out):
+            out.weight.normal_(0, 0.5)
+    aux_batch = _aux_batch(batch)
+
+    def diffusion_loss() -> float:
+        return loss_with_seed(policy, aux_batch)["loss_arm"].item()
+
+    policy.train()
+    before = diffusion_loss()
+    policy.eval()
+    before_eval = diffusion_loss()
+    with torch.no_grad():
+        policy.aux_head.mlp[-1].bias.add_(3.0)
+    policy.train()
+    assert diffusion_loss() == before
+    policy.eval()
+    assert diffusion_loss() != before_eval
+    with pytest.raises(ValueError, match=r"aux_target must be \(B, 2\)"):
+        policy.compute_loss({**aux_batch, "aux_target": aux_batch["aux_target"][:, :1]})

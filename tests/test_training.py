@@ -232,6 +232,7 @@ def test_auxiliary_targets_train_a_head_and_stay_out_of_the_policys_state(
     assert list(runnable.state_names) == list(task.state_names)
     assert runnable.policy.aux_dim == 3 and runnable.policy.feeds_aux
     assert runnable.meta["normalizers"]["aux"]["names"] == pose
+    assert runnable.describe()["aux_targets"] == pose and runnable.describe()["aux_fed_to_decoder"]
     ev = evaluate(
         result.checkpoint, recorded, episodes=1, runs=1, workers=0, max_steps=20, progress=False
     )

@@ -95,10 +95,14 @@ class AuxiliaryConfig:
     pooling over the fused visual tokens -> the K targets, trained with weight * MSE beside the
     diffusion loss (not in the paper: it makes the encoder find what the targets locate, e.g.
     the object). feed_decoder: the prediction joins the state condition of the decoder (at
-    inference too), so the decoder is told what the head sees."""
+    inference too), so the decoder is told what the head sees. teacher_forcing (with
+    feed_decoder): in training steps the decoder is conditioned on the recorded targets
+    instead, as a privileged-state policy is, and the head learns from its own loss only;
+    validation and inference use the prediction."""
 
     weight: float = 1.0
     feed_decoder: bool = False
+    teacher_forcing: bool = False
 
 
 @dataclass

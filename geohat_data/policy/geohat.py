@@ -324,7 +324,12 @@ class GeoHATPolicy(nn.Module):
         if state.ndim != 2 or state.shape[1] != self.state_dim:
             raise ValueError(f"state must be (B, {self.state_dim}), got {tuple(state.shape)}")
         aux = self.aux_head(tokens, key_valid) if with_aux and self.aux_head is not None else None
-        cond = torch.cat([state, aux.float()], dim=1) if self.feeds_aux else state
+        cond = state
+        if self.feeds_aux:
+            fed = aux.float()
+            if self.training and self.cfg.auxiliary.teacher_forcing and "aux_target" in obs:
+                fed = torch.as_tensor(obs["aux_target"]).to(state.device).float()
+            cond = torch.cat([state, fed], dim=1)
         # All-valid keys need no mask: None lets SDPA take its unmasked path.
         mask = None if bool(key_valid.all()) else key_valid
         return self.decoder.prepare(tokens, mask, cond), aux
@@ -357,6 +362,15 @@ class GeoHATPolicy(nn.Module):
                 f"action_arm / action_base must be (B, {self.horizon}, {self.arm_dim}) / "
                 f"(B, {self.horizon}, {self.base_dim}), got {tuple(arm0.shape)} / {tuple(base0.shape)}"
             )
+        if self.aux_head is not None:
+            if "aux_target" not in batch:
+                raise ValueError(
+                    "this policy has an auxiliary head: the batch needs 'aux_target' (a "
+                    "GeoHATDataset with the same aux_state)"
+                )
+            shape = tuple(torch.as_tensor(batch["aux_target"]).shape)
+            if shape != (B, self.aux_dim):
+                raise ValueError(f"aux_target must be (B, {self.aux_dim}), got {shape}")
         ctx, aux = self._encode(batch, with_aux=True)
         device = ctx.state_emb.device
         arm0, base0 = arm0.to(device), base0.to(device)
@@ -380,16 +394,7 @@ class GeoHATPolicy(nn.Module):
         loss = self.cfg.loss.arm_weight * loss_arm + self.cfg.loss.base_weight * loss_base
         out = {"loss": loss, "loss_arm": loss_arm, "loss_base": loss_base}
         if aux is not None:
-            if "aux_target" not in batch:
-                raise ValueError(
-                    "this policy has an auxiliary head: the batch needs 'aux_target' (a "
-                    "GeoHATDataset with the same aux_state)"
-                )
             target = torch.as_tensor(batch["aux_target"]).to(device).float()
-            if tuple(target.shape) != (B, self.aux_dim):
-                raise ValueError(
-                    f"aux_target must be (B, {self.aux_dim}), got {tuple(target.shape)}"
-                )
             out["loss_aux"] = (aux.float() - target).pow(2).mean()
             out["loss"] = loss + self.cfg.auxiliary.weight * out["loss_aux"]
         return out

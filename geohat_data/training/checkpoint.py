@@ -187,6 +187,8 @@ class RunnablePolicy:
             "noise_scale": self.noise_scale,
             "geometry": self.run.model.geometry.input,
             "fusion": self.run.model.fusion,
+            "aux_targets": list(self.run.normalizers.get("aux", {}).get("names") or []),
+            "aux_fed_to_decoder": bool(self.run.aux_dim and self.run.model.auxiliary.feed_decoder),
             "datasets": [
                 {k: d.get(k) for k in ("path", "task", "episodes", "steps")}
                 for d in self.run.datasets

@@ -76,6 +76,13 @@ def _devices(value: str) -> int | str:
     help="Optimizer steps in total (default: the config's training/max_steps).",
 )
 @click.option(
+    "--max-minutes",
+    type=float,
+    default=None,
+    help="Also stop after this many minutes of training wall time (this start's); the "
+    "learning-rate schedule still spans --max-steps.",
+)
+@click.option(
     "--set",
     "sets",
     multiple=True,
@@ -144,6 +151,7 @@ def train_cmd(
     config: str,
     out_dir: Path,
     max_steps: int | None,
+    max_minutes: float | None,
     sets: tuple[str, ...],
     devices: str,
     accelerator: str,
@@ -172,6 +180,7 @@ def train_cmd(
             config,
             out_dir,
             max_steps=max_steps,
+            max_time_s=None if max_minutes is None else 60.0 * max_minutes,
             devices=_devices(devices),
             accelerator=accelerator,
             strategy=strategy,
