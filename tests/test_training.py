@@ -407,6 +407,13 @@ def test_train_command(store: Path, tmp_path: Path) -> None:
     meta = read_checkpoint(out / "checkpoints" / "last.ckpt").meta
     assert meta["model_config"]["geometry"]["input"] == "none"  # the ablation switch arrived
 
+    # --max-minutes stops a run long before its steps (the schedule still spans them).
+    timed = [*args[:5], str(tmp_path / "timed"), "--max-steps", "100000", *args[8:]]
+    result = CliRunner().invoke(train_cmd, [*timed, "--max-minutes", "0.002"])
+    assert result.exit_code == 0, result.output
+    stopped = read_checkpoint(tmp_path / "timed" / "checkpoints" / "last.ckpt").meta
+    assert 0 < stopped["global_step"] < 100, stopped["global_step"]
+
     bad = CliRunner().invoke(
         train_cmd,
         ["--dataset", str(store), "--config", "no_such_config", "--out", str(tmp_path / "x")],
