@@ -44,18 +44,10 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from geohat_data.dataset import GeoHATDataset
     from geohat_data.training.checkpoint import load_policy
 
     pol = load_policy(args.checkpoint, device="cpu", use_ema=not args.raw)
-    meta = pol.meta
-    store = args.store or Path(meta["datasets"][0]["path"])
-    split = meta.get("split", {})
-    ds = GeoHATDataset(
-        store, horizon=pol.horizon, split="val", val_fraction=split.get("val_fraction", 0.1),
-        split_seed=split.get("split_seed", 0), crop_size=pol.crop_size, random_crop=False,
-        cameras=tuple(pol.camera_names),
-    )  # fmt: skip
+    ds = pol.validation_dataset(args.store)
     names = pol.embodiment.action_names
     g_dim = names.index("gripper")
     an = pol.action_normalization.action

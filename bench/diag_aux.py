@@ -33,7 +33,6 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from geohat_data.dataset import GeoHATDataset
     from geohat_data.normalize import Normalizer
     from geohat_data.training.checkpoint import load_policy
 
@@ -43,13 +42,7 @@ def main() -> None:
     if not aux:
         raise SystemExit(f"{args.checkpoint}: trained without auxiliary targets (aux_state)")
     norm = Normalizer.from_dict(aux)
-    split = meta.get("split", {})
-    ds = GeoHATDataset(
-        args.store or Path(meta["datasets"][0]["path"]), horizon=pol.horizon, split="val",
-        val_fraction=split.get("val_fraction", 0.1), split_seed=split.get("split_seed", 0),
-        crop_size=pol.crop_size, random_crop=False, cameras=tuple(pol.camera_names),
-        aux_state=tuple(meta["training_config"]["aux_state"]),
-    )  # fmt: skip
+    ds = pol.validation_dataset(args.store)
     pred, true, phase = [], [], []
     for start in range(0, len(ds), args.batch):
         idx = np.arange(start, min(start + args.batch, len(ds)))

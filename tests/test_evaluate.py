@@ -60,6 +60,19 @@ def test_training_validates_with_ema_and_keeps_the_best(run: Any) -> None:
     assert "val/loss" in metrics.splitlines()[0]
 
 
+def test_a_checkpoints_validation_dataset_is_its_held_out_split(store: Path, run: Any) -> None:
+    """`validation_dataset()` rebuilds the episodes the run validated on (what the open-loop
+    diagnostics in bench/ read): the val split of its store, not its training episodes."""
+    from geohat_data.dataset import GeoHATDataset
+    from geohat_data.training import load_policy
+
+    val = load_policy(run.checkpoint, device="cpu").validation_dataset()
+    train_set = GeoHATDataset(store, split="train", horizon=16)
+    assert val.num_episodes == 1 and train_set.num_episodes == 1
+    assert set(val.episode_ids) == set(np.flatnonzero(train_set.episode_is_val))
+    assert not val.random_crop and val.crop_size == 126 and val.horizon == 16
+
+
 def test_env_observation_converts_to_the_dataset_frame(store: Path, run: Any) -> None:
     """Replay episode 0 from its seed with its recorded actions: at every compared step the live
     observation, converted for the policy, equals the dataset's centre-cropped, normalized

@@ -57,7 +57,7 @@ def tiny_cfg(**overrides: Any) -> PolicyConfig:
 
 
 def make_policy(
-    dataset: GeoHATDataset, cfg: PolicyConfig | None = None, seed: int = 0
+    dataset: GeoHATDataset, cfg: PolicyConfig | None = None, seed: int = 0, aux_dim: int = 0
 ) -> GeoHATPolicy:
     torch.manual_seed(seed)
     return GeoHATPolicy(
@@ -67,6 +67,7 @@ def make_policy(
         len(dataset.base_dims),
         camera_names=tuple(dataset.cameras),
         horizon=dataset.horizon,
+        aux_dim=aux_dim,
     )
 
 
@@ -323,16 +324,7 @@ def test_auxiliary_head_trains_on_its_targets_and_feeds_the_decoder_when_asked(
     prediction conditions the decoder only with feed_decoder, and a batch without targets is
     refused by name."""
     cfg = tiny_cfg(**{"model.auxiliary.weight": 0.5, "model.auxiliary.feed_decoder": feed})
-    torch.manual_seed(0)
-    policy = GeoHATPolicy(
-        cfg,
-        dataset.embodiment.state_dim,
-        len(dataset.arm_dims),
-        len(dataset.base_dims),
-        camera_names=tuple(dataset.cameras),
-        horizon=dataset.horizon,
-        aux_dim=2,
-    )
+    policy = make_policy(dataset, cfg, aux_dim=2)
     aux_batch = _aux_batch(batch)
     out = loss_with_seed(policy, aux_batch)
     torch.testing.assert_close(
@@ -379,16 +371,7 @@ def test_teacher_forcing_conditions_training_steps_on_the_recorded_targets(
     cfg = tiny_cfg(
         **{"model.auxiliary.feed_decoder": True, "model.auxiliary.teacher_forcing": True}
     )
-    torch.manual_seed(0)
-    policy = GeoHATPolicy(
-        cfg,
-        dataset.embodiment.state_dim,
-        len(dataset.arm_dims),
-        len(dataset.base_dims),
-        camera_names=tuple(dataset.cameras),
-        horizon=dataset.horizon,
-        aux_dim=2,
-    )
+    policy = make_policy(dataset, cfg, aux_dim=2)
     with torch.no_grad():  # a decoder whose output depends on its condition (zero-init: not)
         policy.decoder.final_adaln[-1].weight.normal_(0, 0.5)
         for out in (policy.decoder.arm_out, policy.decoder.base_out):

@@ -202,6 +202,25 @@ class RunnablePolicy:
             out.setdefault(str(d.get("task")), set()).update(int(s) for s in d.get("seeds", []))
         return out
 
+    def validation_dataset(self, store: str | Path | None = None) -> Any:
+        """The held-out episodes of the run's first store (or of `store`) as its validation saw
+        them: the run's split (val_fraction, split seed), horizon, crop size, cameras and
+        auxiliary targets, centre crop."""
+        from geohat_data.dataset import GeoHATDataset
+
+        split = self.meta.get("split", {})
+        return GeoHATDataset(
+            store or Path(self.meta["datasets"][0]["path"]),
+            horizon=self.horizon,
+            split="val",
+            val_fraction=split.get("val_fraction", 0.1),
+            split_seed=split.get("split_seed", 0),
+            crop_size=self.crop_size,
+            random_crop=False,
+            cameras=tuple(self.camera_names),
+            aux_state=tuple(self.meta["training_config"].get("aux_state") or ()),
+        )
+
     # ------------------------------------------------------------------------ observations
     def make_converter(
         self,
