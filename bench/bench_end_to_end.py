@@ -327,6 +327,9 @@ def main() -> None:
     work = args.workdir
     work.mkdir(parents=True, exist_ok=True)
     task = get_task(args.task)
+    # Evaluated on the registered task: `evaluate` adds the privileged extras a checkpoint's
+    # state holds, and one trained with them as auxiliary targets only has none.
+    eval_task = task
     if args.privileged_extra:
         extras = [*task.privileged_extras, *args.privileged_extra]
         task = task.replace(state={"privileged_extras": extras})
@@ -377,7 +380,7 @@ def main() -> None:
         t = time.perf_counter()
         ev = evaluate(
             out["checkpoint"],
-            task,
+            eval_task,
             episodes=args.episodes,
             runs=args.runs,
             workers=args.workers,
@@ -395,7 +398,7 @@ def main() -> None:
             "videos": ev.videos,
         }
         if args.eval_every_minutes:
-            _evaluate_along_run(name, out, ev, task, args, work)
+            _evaluate_along_run(name, out, ev, eval_task, args, work)
         results["variants"][name] = out
         (work / "results.json").write_text(json.dumps(results, indent=2, default=str))
 

@@ -232,8 +232,7 @@ def test_evaluate_end_to_end_on_a_builtin_task(run: Any, tmp_path: Path) -> None
 
 def test_a_privileged_state_checkpoint_is_evaluated_with_its_extras() -> None:
     """A checkpoint trained with the object pose added to the state (the perception ablation)
-    is evaluated on its task with that extra in the state, one trained without the extra its
-    store recorded without it; other mismatches stay refused."""
+    is evaluated on its task with that extra in the state; other mismatches stay refused."""
     from types import SimpleNamespace
 
     from geohat_data.sim.evaluate import _check_task_fits, task_for_policy
@@ -247,11 +246,6 @@ def test_a_privileged_state_checkpoint_is_evaluated_with_its_extras() -> None:
     assert fitted.privileged_extras == ("obj_pose_wrt_base",)
     assert fitted.state_names == names
     assert task_for_policy(task, SimpleNamespace(state_names=task.state_names)) is task
-    # A store that recorded the pose as an auxiliary target only: the policy is evaluated
-    # without it in its state.
-    recorded = task.replace(state={"privileged_extras": ["obj_pose_wrt_base"]})
-    unfitted = task_for_policy(recorded, SimpleNamespace(state_names=task.state_names))
-    assert unfitted.privileged_extras == () and unfitted.state_names == task.state_names
 
     # A state built from other terms is not patched: the fit check names both sizes.
     other = SimpleNamespace(state_names=task.state_names[:12], embodiment=None)

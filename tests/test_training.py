@@ -195,8 +195,7 @@ def test_auxiliary_targets_train_a_head_and_stay_out_of_the_policys_state(
 ) -> None:
     """A store recording the object pose trains, with training.aux_state, a policy whose state
     leaves the pose out: the auxiliary loss is logged and falls, the checkpoint rebuilds the
-    head (fed to the decoder), and the task that records the pose evaluates it in a real env
-    with the policy's own smaller state."""
+    head (fed to the decoder), and the plain task evaluates it in a real env."""
     from geohat_data.sim.collector import collect, rollout_spec_for_task
     from geohat_data.sim.evaluate import evaluate
     from geohat_data.sim.tasks import get_task
@@ -234,7 +233,7 @@ def test_auxiliary_targets_train_a_head_and_stay_out_of_the_policys_state(
     assert runnable.meta["normalizers"]["aux"]["names"] == pose
     assert runnable.describe()["aux_targets"] == pose and runnable.describe()["aux_fed_to_decoder"]
     ev = evaluate(
-        result.checkpoint, recorded, episodes=1, runs=1, workers=0, max_steps=20, progress=False
+        result.checkpoint, TASK, episodes=1, runs=1, workers=0, max_steps=20, progress=False
     )
     assert len(ev.results) == 1 and ev.predictions >= 2
 

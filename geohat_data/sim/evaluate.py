@@ -379,18 +379,17 @@ def configure_sampling(
 
 
 def task_for_policy(task: Any, policy: Any) -> Any:
-    """The task as the policy observes it: the same state terms with the policy's own
-    privileged extras. A checkpoint trained with extras the task does not record (an ablation,
-    e.g. the object pose in the state) gets them added; one trained on a store that recorded
-    more than the policy was given (training-only auxiliary targets, training.aux_state) gets
-    them left out. Any other mismatch is left for `_check_task_fits` to report."""
+    """The task as the policy observes it: a checkpoint trained with privileged extras the task
+    does not record (an ablation, e.g. the object pose in the state) is evaluated on the same
+    task with those extras added to its state; any other mismatch is left for
+    `_check_task_fits` to report."""
     if tuple(task.state_names) == tuple(policy.state_names):
         return task
     try:
         terms, extras = state_composition(policy.state_names)
     except ValueError:
         return task
-    if list(terms) != list(task.state_terms):
+    if list(terms) != list(task.state_terms) or not set(task.privileged_extras) <= set(extras):
         return task
     return task.replace(state={"privileged_extras": list(extras)})
 
