@@ -2,8 +2,9 @@
 from the fused visual tokens by one learned query's attention, trained beside the diffusion loss.
 
 Not in the paper. It gives the encoder a direct signal for what its targets locate: with a
-randomly initialized ViT and a cube a few pixels wide, the diffusion loss alone did not make
-the tokens carry the cube's position (docs/learning_experiments.md, E8).
+randomly initialized ViT and a cube a few pixels wide, a policy trained on the diffusion loss
+alone was at 7 %, against 28 % with the cube's pose in its state (docs/learning_experiments.md,
+E7 and E8).
 """
 
 from __future__ import annotations
