@@ -420,7 +420,8 @@ def read_metrics(out_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
 
 def write_curves(out_dir: str | Path) -> Path:
     """<out_dir>/curves.png: train and validation losses, validation action MSE (and the
-    auxiliary head's, when the run has one) and the learning rate against the step, from the run's metrics.csv files."""
+    auxiliary head's, when the run has one) and the learning rate against the step, from the
+    run's metrics.csv files."""
     import matplotlib
 
     matplotlib.use("Agg")
