@@ -6,13 +6,14 @@ dataset in its root attributes, so a dataset, and a policy trained on it, knows 
 
 A state vector is the concatenation of state terms (`qpos`, `qvel` from obs["agent"],
 `tcp_pose_wrt_base` from obs["extra"]), each named by the embodiment's names with the term's
-prefix, then privileged extras (obs["extra"][<extra>], named `<extra>_<i>`). `state_names` builds
+prefix, then privileged extras (obs["extra"][<extra>], or one DERIVED_EXTRAS computes from
+another, named `<extra>_<i>`). `state_names` builds
 the names from (terms, extras) and `state_composition` recovers (terms, extras) from the names.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,12 +21,34 @@ from typing import Any
 import numpy as np
 
 from geohat_data.config import ConfigError, load_file, resolve_pipeline, validate_against
+from geohat_data.pose import quat_yaw
 
 # Embodiment state names of each state term (the naming convention of every embodiment file).
 STATE_TERM_PREFIX = {"qpos": "qpos_", "qvel": "qvel_", "tcp_pose_wrt_base": "tcp_"}
 # MS-HAB's obs["extra"] terms beyond the proprio (REFERENCE.md section 2) and their widths:
-# object pose xyz + wxyz, goal position xyz, grasp flag.
-PRIVILEGED_EXTRA_DIMS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3, "is_grasped": 1}
+# object pose xyz + wxyz, goal position xyz, grasp flag; then the parts of the object pose that
+# DERIVED_EXTRAS computes: its position, and its yaw as (cos 4 yaw, sin 4 yaw), the heading of a
+# cube up to its 4-fold symmetry (what a camera can tell; the quaternion's yaw is not).
+PRIVILEGED_EXTRA_DIMS = {
+    "obj_pose_wrt_base": 7,
+    "goal_pos_wrt_base": 3,
+    "is_grasped": 1,
+    "obj_pos_wrt_base": 3,
+    "obj_yaw4_wrt_base": 2,
+}
+
+
+def _yaw4(pose: np.ndarray) -> np.ndarray:
+    yaw = 4 * quat_yaw(pose[..., 3:7])
+    return np.stack([np.cos(yaw), np.sin(yaw)], axis=-1).astype(np.float32)
+
+
+# Extras made from another obs["extra"] term (name -> (source term, (..., D) -> (..., d))), so the
+# envs' observations (and the flat "state" vector experts were trained on) stay as MS-HAB's.
+DERIVED_EXTRAS: dict[str, tuple[str, Callable[[np.ndarray], np.ndarray]]] = {
+    "obj_pos_wrt_base": ("obj_pose_wrt_base", lambda pose: pose[..., :3]),
+    "obj_yaw4_wrt_base": ("obj_pose_wrt_base", _yaw4),
+}
 
 
 @dataclass(frozen=True)

@@ -172,6 +172,12 @@ def rotation_log(r: np.ndarray) -> np.ndarray:
     return vec * angle / (2 * np.sin(angle))
 
 
+def quat_yaw(q: np.ndarray) -> np.ndarray:
+    """(...,) yaw in rad (rotation about z of the z-y-x Euler angles) of (..., 4) wxyz quaternions."""
+    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Angle(s) in rad wrapped to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi

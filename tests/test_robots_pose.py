@@ -102,3 +102,35 @@ def test_state_vocabulary_round_trips() -> None:
         state_composition(["is_grasped_0", "qpos_torso_lift"])
     with pytest.raises(ValueError, match="appears twice"):
         state_composition(["qpos_a", "qvel_a", "qpos_b"])
+
+
+def test_derived_extras_are_the_object_position_and_its_four_fold_yaw() -> None:
+    from geohat_data.sim.recorder import state_from_obs
+
+    poses = _random_poses(64, seed=3)
+    yaw = np.random.default_rng(4).uniform(-np.pi, np.pi, size=64)
+    # Poses turned about z only: quat_yaw recovers the turn.
+    poses[:, 3:] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
+    np.testing.assert_allclose(pose.quat_yaw(poses[:, 3:]), yaw, atol=1e-9)
+    obs = {"extra": {"obj_pose_wrt_base": torch.as_tensor(poses, dtype=torch.float32)}}
+    state = state_from_obs(obs, [], ["obj_pos_wrt_base", "obj_yaw4_wrt_base"])
+    assert state.shape == (64, 5)
+    np.testing.assert_allclose(state[:, :3], poses[:, :3], atol=1e-6)
+    np.testing.assert_allclose(
+        state[:, 3:], np.stack([np.cos(4 * yaw), np.sin(4 * yaw)], 1), atol=1e-5
+    )
+    # A cube turned by a quarter turn looks the same, and so is its yaw4; the quaternion is not.
+    quarter = pose.quat_mul(poses[:, 3:], np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]))
+    turned = {"extra": {"obj_pose_wrt_base": np.concatenate([poses[:, :3], quarter], axis=1)}}
+    np.testing.assert_allclose(
+        state_from_obs(turned, [], ["obj_yaw4_wrt_base"]), state[:, 3:], atol=1e-5
+    )
+    assert np.abs(quarter - poses[:, 3:]).max() > 0.5
+    # An extra the env gives itself wins over the derivation; a missing source is named.
+    given = {"extra": {"obj_pos_wrt_base": np.zeros((2, 3)), "obj_pose_wrt_base": poses[:2]}}
+    assert not state_from_obs(given, [], ["obj_pos_wrt_base"]).any()
+    with pytest.raises(KeyError, match="no extra/obj_pose_wrt_base"):
+        state_from_obs({"extra": {"tcp_pose_wrt_base": poses}}, [], ["obj_yaw4_wrt_base"])
+    emb = Embodiment.load("fetch_mshab")
+    names = state_names(emb, ["qpos"], ["obj_pos_wrt_base", "obj_yaw4_wrt_base"])
+    assert state_composition(names) == (["qpos"], ["obj_pos_wrt_base", "obj_yaw4_wrt_base"])

@@ -232,10 +232,31 @@ def test_auxiliary_targets_train_a_head_and_stay_out_of_the_policys_state(
     assert runnable.policy.aux_dim == 3 and runnable.policy.feeds_aux
     assert runnable.meta["normalizers"]["aux"]["names"] == pose
     assert runnable.describe()["aux_targets"] == pose and runnable.describe()["aux_fed_to_decoder"]
+    # A prediction records the head's output the decoder was conditioned on, in meters.
+    from geohat_data.dataset import GeoHATDataset
+
+    ds = GeoHATDataset(store, split="all", random_crop=False, aux_state=tuple(pose))
+    batch = ds.get_batch(np.arange(8) * 2)
+    runnable.predict_chunk(batch, generator=torch.Generator().manual_seed(0), rows=[4, 1, 7])
+    with torch.no_grad():
+        head = runnable.policy.predict_aux(runnable.policy_input(batch)).numpy()
+    head = runnable.aux_normalizer.unnormalize(head.astype(np.float64))
+    assert sorted(runnable.last_aux) == [1, 4, 7]
+    for row in (1, 4, 7):
+        np.testing.assert_allclose(runnable.last_aux[row], head[row], atol=1e-5)
+    poses = np.random.default_rng(0).normal(size=(2, 7))
+    truth = runnable.aux_truth({"sensor_data": {}, "extra": {"obj_pose_wrt_base": poses}})
+    np.testing.assert_allclose(truth, poses[:, :3], atol=1e-6)
+
     ev = evaluate(
         result.checkpoint, TASK, episodes=1, runs=1, workers=0, max_steps=20, progress=False
     )
     assert len(ev.results) == 1 and ev.predictions >= 2
+    # The head's error in the policy's own rollout, per target, in meters.
+    assert ev.results[0].aux_predictions == ev.predictions
+    assert ev.aux_rmse is not None and list(ev.aux_rmse["all"]) == pose
+    assert all(0 < v < 5 for v in ev.aux_rmse["all"].values()), ev.aux_rmse
+    assert "auxiliary head RMSE" in ev.summary()
 
 
 def test_receding_horizon_predicts_every_n_action_steps(

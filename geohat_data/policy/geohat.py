@@ -415,8 +415,10 @@ class GeoHATPolicy(nn.Module):
         (B, H, base)} in float32. Starts from N(0, I) drawn from `generator` (arm, then base),
         times `noise_scale` (1: the trained sampler; below 1 a lower-temperature start, 0 one
         deterministic chunk per observation; the same draws are consumed at any scale).
-        Dropout follows the module's mode: call eval() first for deterministic actions."""
-        ctx = self.decoder_context(obs)
+        Dropout follows the module's mode: call eval() first for deterministic actions. A policy
+        that feeds its auxiliary head to the decoder also returns the head's prediction it was
+        conditioned on, "aux" (B, K) normalized."""
+        ctx, aux = self._encode(obs, with_aux=self.feeds_aux)
         device = ctx.state_emb.device
         B = ctx.state_emb.shape[0]
         arm = _randn((B, self.horizon, self.arm_dim), generator, device) * noise_scale
@@ -428,7 +430,10 @@ class GeoHATPolicy(nn.Module):
             pred_arm, pred_base = self.decoder.denoise(arm, base, steps, ctx)
             arm = self.diffusion.step(pred_arm, t, arm)
             base = self.diffusion.step(pred_base, t, base)
-        return {"action_arm": arm, "action_base": base}
+        out = {"action_arm": arm, "action_base": base}
+        if aux is not None:
+            out["aux"] = aux.float()
+        return out
 
 
 def _randn(

@@ -64,6 +64,10 @@ class EpisodeResult:
     video: str | None = None
     # MS-HAB: the episode's build config, task plan, init config and spawn indices.
     mshab: dict[str, Any] | None = None
+    # A policy that feeds an auxiliary head to its decoder: the summed squared error (K,) of
+    # the head's raw predictions against the env's values, and how many predictions.
+    aux_sq_err: list[float] | None = None
+    aux_predictions: int = 0
 
 
 @dataclass
@@ -90,6 +94,9 @@ class EvalReport:
     videos: list[str] = field(default_factory=list)
     # MS-HAB: the task plan split evaluated on ('val' = MS-HAB's held-out episodes).
     split: str | None = None
+    # The auxiliary head in the policy's own rollouts: {"all" | "success" | "failure":
+    # {target name: RMSE in the target's units}} (None: no head fed to the decoder).
+    aux_rmse: dict[str, dict[str, float]] | None = None
 
     def summary(self) -> str:
         runs = ", ".join(f"{100 * r:.1f}" for r in self.per_run)
@@ -101,11 +108,15 @@ class EvalReport:
         cond = f"; {', '.join(perturb)}" if perturb else ""
         pred = f", {self.predict_ms:.0f} ms per prediction" if self.predict_ms else ""
         where = f" on MS-HAB's {self.split} task plans" if self.split else ""
+        aux = ""
+        if self.aux_rmse:
+            errs = ", ".join(f"{k} {v:.3g}" for k, v in self.aux_rmse["all"].items())
+            aux = f"; auxiliary head RMSE in its rollouts: {errs}"
         return (
             f"{self.task}: success {100 * self.mean:.1f} ± {100 * self.std:.1f} % "
             f"({self.runs} run(s) x {self.episodes} unseen episodes{where}, max {self.max_steps} steps, "
             f"seeds from {self.seed_offset}{cond}); per run: {runs}; "
-            f"{self.env_steps} env steps in {self.wall_s:.0f} s{pred}"
+            f"{self.env_steps} env steps in {self.wall_s:.0f} s{pred}{aux}"
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -191,6 +202,8 @@ class _EvalHooks:
         self.jobs: list[EvalJob | None] = [None] * self.num_envs
         self.rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self.frames: list[list[np.ndarray]] = [[] for _ in range(self.num_envs)]
+        self.aux_sq: list[np.ndarray | None] = [None] * self.num_envs
+        self.aux_n = [0] * self.num_envs
         # One diffusion-noise generator per process; with a single env it is re-seeded per
         # episode, so an episode's rollout does not depend on which worker ran it.
         self.generator = torch.Generator(device=policy.device)
@@ -204,6 +217,7 @@ class _EvalHooks:
             self.jobs[i] = slot.job
             self.rngs[i] = np.random.default_rng([slot.job.seed, _DEPTH_STREAM])
             self.frames[i] = []
+            self.aux_sq[i], self.aux_n[i] = None, 0
         if started:
             first = next(iter(started.values())).job
             self.generator.manual_seed(int(first.seed) * 2 + _NOISE_STREAM)
@@ -218,6 +232,13 @@ class _EvalHooks:
         actions = self.policy.act(obs, generator=self.generator, rngs=self.rngs, active=active)
         if predicting and self.on_predict is not None:
             self.on_predict(time.perf_counter() - t)
+        predicted_aux = getattr(self.policy, "last_aux", None)
+        truth = self.policy.aux_truth(obs) if predicted_aux else None
+        if truth is not None:
+            for i, pred in predicted_aux.items():
+                sq = (np.asarray(pred, dtype=np.float64) - truth[i]) ** 2
+                self.aux_sq[i] = sq if self.aux_sq[i] is None else self.aux_sq[i] + sq
+                self.aux_n[i] += 1
         if self.spec.zero_head_actions:
             actions[:, list(self.spec.head_action_dims)] = 0.0
         return actions
@@ -245,9 +266,14 @@ class _EvalHooks:
         self.frames[i] = []
         # The report counts steps to success: the first successful step, 1-based.
         first = slot.first_success + 1 if ok else None
+        sq = self.aux_sq[i]
         self.emit(
-            EpisodeResult(job.run, job.index, job.seed, ok, slot.steps, first, video, slot.origin)
-        )
+            EpisodeResult(
+                job.run, job.index, job.seed, ok, slot.steps, first, video, slot.origin,
+                aux_sq_err=None if sq is None else [float(x) for x in sq],
+                aux_predictions=self.aux_n[i],
+            )
+        )  # fmt: skip
 
 
 def run_policy_rollouts(
@@ -595,11 +621,27 @@ def evaluate(
         predictions=len(predict_s),
         policy=policy_info,
         videos=[r.video for r in results if r.video],
+        aux_rmse=_aux_rmse(results, policy_info.get("aux_targets") or []),
     )
     if json_out is not None:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(json_out).write_text(json.dumps(report.to_dict(), indent=2))
     return report
+
+
+def _aux_rmse(results: list[EpisodeResult], names: list[str]) -> dict[str, dict[str, float]] | None:
+    """Per-target RMSE of the auxiliary head over all predictions, and over those of the
+    successful and of the failed episodes (a group without predictions is left out)."""
+    scored = [r for r in results if r.aux_sq_err is not None and r.aux_predictions]
+    if not scored or len(names) != len(scored[0].aux_sq_err or []):
+        return None
+    out: dict[str, dict[str, float]] = {}
+    for group, keep in (("all", None), ("success", True), ("failure", False)):
+        rs = [r for r in scored if keep is None or r.success == keep]
+        if rs:
+            sq = np.sum([r.aux_sq_err for r in rs], axis=0) / sum(r.aux_predictions for r in rs)
+            out[group] = {n: float(np.sqrt(v)) for n, v in zip(names, sq, strict=True)}
+    return out
 
 
 def _refuse_seen_seeds(policy: Any, seeds: list[list[int]], checkpoint: Any) -> None:

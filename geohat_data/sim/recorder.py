@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from geohat_data.arrays import to_numpy
+from geohat_data.embodiment import DERIVED_EXTRAS
 from geohat_data.episode import CameraFrames, Episode
 from geohat_data.geometry import MAX_DEPTH_M, POINTMAP_SCALE, pointmap_from_depth
 from geohat_data.pose import camera_pose_wrt_base
@@ -21,7 +22,8 @@ from geohat_data.robots import fetch
 
 def state_from_obs(obs: dict[str, Any], terms: list[str], extras: list[str]) -> np.ndarray:
     """(num_envs, S) float32: `terms` (qpos, qvel from obs["agent"], others from obs["extra"])
-    then the privileged `extras` from obs["extra"], each flattened per env."""
+    then the privileged `extras` from obs["extra"] (or derived from another of its terms,
+    embodiment.DERIVED_EXTRAS), each flattened per env."""
     parts = []
     for term in [*terms, *extras]:
         if term in ("qpos", "qvel"):
@@ -31,11 +33,11 @@ def state_from_obs(obs: dict[str, Any], terms: list[str], extras: list[str]) -> 
             if x.shape[-1] == fetch.DOF:
                 x = x[..., fetch.NUM_VIRTUAL_JOINTS :]
         else:
-            if term not in obs.get("extra", {}):
-                raise KeyError(
-                    f"observation has no extra/{term} (has: {sorted(obs.get('extra', {}))})"
-                )
-            x = to_numpy(obs["extra"][term])
+            extra = obs.get("extra", {})
+            source, derive = DERIVED_EXTRAS.get(term, (term, None))
+            if term not in extra and source not in extra:
+                raise KeyError(f"observation has no extra/{source} (has: {sorted(extra)})")
+            x = to_numpy(extra[term]) if term in extra else derive(to_numpy(extra[source]))
         parts.append(x.reshape(x.shape[0], -1).astype(np.float32))
     return np.concatenate(parts, axis=1)
 

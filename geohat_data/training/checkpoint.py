@@ -14,6 +14,7 @@ Everything but the tensors is plain data, so the file loads with `torch.load(wei
 from __future__ import annotations
 
 import contextlib
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,10 +24,11 @@ import numpy as np
 import torch
 
 from geohat_data.arrays import to_numpy
-from geohat_data.embodiment import Embodiment, state_composition
+from geohat_data.embodiment import Embodiment, state_composition, state_names
 from geohat_data.normalize import ActionNormalizer, Normalizer
 from geohat_data.robots import fetch
 from geohat_data.sim.policy_input import ObservationConverter
+from geohat_data.sim.recorder import state_from_obs
 from geohat_data.training.meta import MetaVersionError, RunMeta
 
 CHECKPOINT_KEY = "geohat"
@@ -163,6 +165,11 @@ class RunnablePolicy:
         self.action_bounds = tuple(float(b) for b in bounds) if bounds else None
         self._converter: ObservationConverter | None = None
         self._queues: list[list[np.ndarray]] = []
+        aux = norms.get("aux")
+        self.aux_normalizer = Normalizer.from_dict(aux) if aux and self.run.aux_dim else None
+        # env index -> the auxiliary head's raw prediction (K,) made by the last act() call;
+        # filled only for a policy that feeds it to its decoder (computed anyway, so free).
+        self.last_aux: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------------------------ description
     @property
@@ -347,9 +354,27 @@ class RunnablePolicy:
         rows: Sequence[int] | None = None,
         rngs: Sequence[np.random.Generator] | None = None,
     ) -> np.ndarray:
-        """(B, H, A) float32 raw actions, clipped to the embodiment's action bounds."""
+        """(B, H, A) float32 raw actions, clipped to the embodiment's action bounds. The
+        auxiliary prediction the decoder was conditioned on, if any, goes to `last_aux`."""
         out = self.predict_normalized(obs, generator=generator, rows=rows, rngs=rngs)
+        if "aux" in out and self.aux_normalizer is not None:
+            aux = self.aux_normalizer.unnormalize(to_numpy(out["aux"]).astype(np.float64))
+            n = aux.shape[0]
+            self.last_aux.update(zip(range(n) if rows is None else rows, aux, strict=True))
         return self.env_actions(out["action_arm"], out["action_base"])
+
+    def aux_truth(self, obs: Mapping[str, Any]) -> np.ndarray | None:
+        """(N, K) the raw values the auxiliary head predicts, from a raw env observation's
+        extras (None without a head, or when the env does not give its extras)."""
+        if self.aux_normalizer is None or not self.aux_normalizer.names or "sensor_data" not in obs:
+            return None
+        names = list(self.aux_normalizer.names)
+        extras = list(dict.fromkeys(re.sub(r"_\d+$", "", n) for n in names))
+        try:
+            full = state_from_obs(dict(obs), [], extras)
+        except KeyError:
+            return None
+        return full[:, [state_names(self.embodiment, [], extras).index(n) for n in names]]
 
     def reset(self, num_envs: int | None = None, env_ids: Sequence[int] | None = None) -> None:
         """Forget queued actions: all envs (optionally resizing to `num_envs`) or `env_ids`."""
@@ -380,6 +405,7 @@ class RunnablePolicy:
             self.reset(num_envs=n)
         wanted = set(range(n)) if active is None else {int(i) for i in active}
         empty = [i for i in self.needs_prediction() if i in wanted]
+        self.last_aux = {}
         if empty:
             sub_rngs = [rngs[i] for i in empty] if rngs is not None else None
             chunk = self.predict_chunk(obs, generator=generator, rows=empty, rngs=sub_rngs)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from geohat_data.arrays import to_numpy
-from geohat_data.pose import pose_to_matrix, quat_to_matrix, rotation_log, wrap_angle
+from geohat_data.pose import pose_to_matrix, quat_to_matrix, quat_yaw, rotation_log, wrap_angle
 from geohat_data.robots import fetch
 
 # Task geometry (m). The gripper_link origin sits between the fingers; the finger pads reach
@@ -496,8 +496,7 @@ class ScriptedExpert:
     def _closing_yaw(self, s: _State) -> float:
         """Finger closing direction for the cube: one of its face normals (yaw + k * 90 deg),
         the one nearest the base's left axis so the wrist turns least."""
-        w, x, y, z = s.obj[3:7]
-        cube_yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        cube_yaw = float(quat_yaw(s.obj[3:7]))
         ref = s.base[2] + np.pi / 2
         k = np.round(wrap_angle(ref - cube_yaw) / (np.pi / 2))
         return float(cube_yaw + k * np.pi / 2)
