@@ -349,3 +349,51 @@ def test_polar_base_controller_drives_smoothly_and_still_succeeds(envs: Any) -> 
     assert "base_controller" not in ScriptedExpert().describe()  # old stores still resume
     with pytest.raises(ValueError, match="base_controller"):
         ScriptedExpert(base_controller="spline")
+
+
+def test_base_grasp_yaw_closes_along_the_base_axis_whatever_the_cubes_yaw(envs: Any) -> None:
+    """grasp_yaw=base: the pick expert closes the fingers along the base's left axis, so the
+    gripper's yaw in the base frame at the close no longer follows the cube's (as cube_face's
+    does, up to the cube's quarter turns), and the pick still succeeds."""
+    from geohat_data.pose import quat_axis, quat_yaw
+
+    env = envs("pick")
+
+    def close_yaws(expert: ScriptedExpert, seed: int) -> tuple[float, float]:
+        """(finger closing direction, cube yaw) in the base frame when the fingers first
+        close; the closing direction is the gripper's y axis (its x axis points down)."""
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, obs, np.array([0]))
+        at_close = None
+        for _ in range(250):
+            action = expert.act(env, obs)
+            if at_close is None and action[0, 7] < 0:
+                extra = {k: v[0].cpu().numpy() for k, v in obs["extra"].items()}
+                fingers = quat_axis(extra["tcp_pose_wrt_base"][3:], 1)
+                at_close = (
+                    float(np.arctan2(fingers[1], fingers[0])),
+                    float(quat_yaw(extra["obj_pose_wrt_base"][3:])),
+                )
+            obs, _, _, _, info = env.step(np.clip(action[0], -1, 1))
+            if bool(info["success"][0]):
+                return at_close
+        raise AssertionError(f"seed {seed}: no success (phase {expert._plans[0].phase})")
+
+    def spread(angles: list[float], fold: int) -> float:
+        """Circular spread (rad) of angles taken modulo 2 pi / fold."""
+        z = np.exp(1j * fold * np.asarray(angles))
+        return float(np.sqrt(-2 * np.log(min(np.abs(z.mean()), 1.0))) / fold)
+
+    seeds = (0, 1, 2, 3)
+    base = [close_yaws(ScriptedExpert(base_controller="polar", grasp_yaw="base"), s) for s in seeds]
+    face = [close_yaws(ScriptedExpert(base_controller="polar"), s) for s in seeds]
+    cube = [c for _, c in face]
+    assert spread(cube, 4) > 0.1, cube  # the seeds' cubes are turned differently
+    # Two fingers: a gripper yaw is the same grasp modulo pi.
+    assert spread([g for g, _ in base], 2) < 0.05, base
+    assert spread([g - c for g, c in face], 4) < 0.02, face
+    assert spread([g - c for g, c in base], 4) > 0.1, base
+    assert ScriptedExpert(grasp_yaw="base").describe()["grasp_yaw"] == "base"
+    assert "grasp_yaw" not in ScriptedExpert().describe()  # old stores still resume
+    with pytest.raises(ValueError, match="grasp_yaw"):
+        ScriptedExpert(grasp_yaw="diagonal")

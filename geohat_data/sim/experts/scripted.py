@@ -46,6 +46,7 @@ HANDLE_OPEN = 1.0 / 3.0
 LOST_HANDLE_DIST = 0.04  # gripper this far from the bar centre: the handle slipped out
 PULL_SPEED = 0.015  # m per control step while pulling / pushing the drawer
 BASE_CONTROLLERS = ("heading", "polar")
+GRASP_YAWS = ("cube_face", "base")
 # Polar base controller gains (1/s): v = K_RHO rho cos(alpha), w = K_ALPHA alpha + K_BETA beta.
 POLAR_K_RHO = 1.5
 POLAR_K_ALPHA = 5.0
@@ -254,6 +255,7 @@ class ScriptedExpert:
         ik_iters: int = 8,
         standoff_noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
         base_controller: str = "heading",
+        grasp_yaw: str = "cube_face",
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
@@ -266,6 +268,13 @@ class ScriptedExpert:
         # coordinates (Siegwart et al., Autonomous Mobile Robots, 3.6.2), continuous in the
         # state except within SETTLE_RADIUS_M of the target.
         self.base_controller = base_controller
+        if grasp_yaw not in GRASP_YAWS:
+            raise ValueError(f"grasp_yaw must be one of {GRASP_YAWS}, got {grasp_yaw!r}")
+        # "cube_face": the fingers close across the cube face nearest the base's left axis, so
+        # the wrist follows the cube's yaw. "base": they close along the base's left axis
+        # whatever the cube's yaw (on an edge or corner, turning the cube as they close): a
+        # grasp that needs the cube's position only.
+        self.grasp_yaw = grasp_yaw
         self.task = task
         self.base_gain = base_gain
         self.yaw_gain = yaw_gain
@@ -339,6 +348,7 @@ class ScriptedExpert:
                 if self.base_controller == "heading"
                 else {"base_controller": self.base_controller}
             ),
+            **({} if self.grasp_yaw == "cube_face" else {"grasp_yaw": self.grasp_yaw}),
         }
 
     # ------------------------------------------------------------------ state
@@ -495,9 +505,12 @@ class ScriptedExpert:
 
     def _closing_yaw(self, s: _State) -> float:
         """Finger closing direction for the cube: one of its face normals (yaw + k * 90 deg),
-        the one nearest the base's left axis so the wrist turns least."""
-        cube_yaw = float(quat_yaw(s.obj[3:7]))
+        the one nearest the base's left axis so the wrist turns least; with grasp_yaw "base"
+        the base's left axis itself."""
         ref = s.base[2] + np.pi / 2
+        if self.grasp_yaw == "base":
+            return float(ref)
+        cube_yaw = float(quat_yaw(s.obj[3:7]))
         k = np.round(wrap_angle(ref - cube_yaw) / (np.pi / 2))
         return float(cube_yaw + k * np.pi / 2)
 
@@ -741,4 +754,6 @@ def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
         kwargs["standoff_noise"] = tuple(float(x) for x in spec["standoff_noise"])
     if "base_controller" in spec:
         kwargs["base_controller"] = str(spec["base_controller"])
+    if "grasp_yaw" in spec:
+        kwargs["grasp_yaw"] = str(spec["grasp_yaw"])
     return ScriptedExpert(task=spec.get("task"), **kwargs)
