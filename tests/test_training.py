@@ -255,6 +255,10 @@ def test_auxiliary_targets_train_a_head_and_stay_out_of_the_policys_state(
     # The head's error in the policy's own rollout, per target, in meters.
     assert ev.results[0].aux_predictions == ev.predictions
     assert ev.aux_rmse is not None and list(ev.aux_rmse["all"]) == pose
+    assert list(ev.aux_rmse["first"]) == pose  # one episode: its first prediction
+    np.testing.assert_allclose(
+        [ev.aux_rmse["first"][n] ** 2 for n in pose], ev.results[0].aux_first_sq_err
+    )
     assert all(0 < v < 5 for v in ev.aux_rmse["all"].values()), ev.aux_rmse
     assert "auxiliary head RMSE" in ev.summary()
 

@@ -68,6 +68,7 @@ class EpisodeResult:
     # the head's raw predictions against the env's values, and how many predictions.
     aux_sq_err: list[float] | None = None
     aux_predictions: int = 0
+    aux_first_sq_err: list[float] | None = None  # the first prediction's, at the start state
 
 
 @dataclass
@@ -94,8 +95,9 @@ class EvalReport:
     videos: list[str] = field(default_factory=list)
     # MS-HAB: the task plan split evaluated on ('val' = MS-HAB's held-out episodes).
     split: str | None = None
-    # The auxiliary head in the policy's own rollouts: {"all" | "success" | "failure":
-    # {target name: RMSE in the target's units}} (None: no head fed to the decoder).
+    # The auxiliary head in the policy's own rollouts: {"all" | "success" | "failure" |
+    # "first": {target name: RMSE in the target's units}}, "first" over each episode's first
+    # prediction (its start state, before the policy moved) (None: no head fed to the decoder).
     aux_rmse: dict[str, dict[str, float]] | None = None
 
     def summary(self) -> str:
@@ -203,6 +205,7 @@ class _EvalHooks:
         self.rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self.frames: list[list[np.ndarray]] = [[] for _ in range(self.num_envs)]
         self.aux_sq: list[np.ndarray | None] = [None] * self.num_envs
+        self.aux_first: list[np.ndarray | None] = [None] * self.num_envs
         self.aux_n = [0] * self.num_envs
         # One diffusion-noise generator per process; with a single env it is re-seeded per
         # episode, so an episode's rollout does not depend on which worker ran it.
@@ -217,7 +220,7 @@ class _EvalHooks:
             self.jobs[i] = slot.job
             self.rngs[i] = np.random.default_rng([slot.job.seed, _DEPTH_STREAM])
             self.frames[i] = []
-            self.aux_sq[i], self.aux_n[i] = None, 0
+            self.aux_sq[i], self.aux_first[i], self.aux_n[i] = None, None, 0
         if started:
             first = next(iter(started.values())).job
             self.generator.manual_seed(int(first.seed) * 2 + _NOISE_STREAM)
@@ -237,7 +240,10 @@ class _EvalHooks:
         if truth is not None:
             for i, pred in predicted_aux.items():
                 sq = (np.asarray(pred, dtype=np.float64) - truth[i]) ** 2
-                self.aux_sq[i] = sq if self.aux_sq[i] is None else self.aux_sq[i] + sq
+                if self.aux_sq[i] is None:
+                    self.aux_sq[i], self.aux_first[i] = sq, sq
+                else:
+                    self.aux_sq[i] = self.aux_sq[i] + sq
                 self.aux_n[i] += 1
         if self.spec.zero_head_actions:
             actions[:, list(self.spec.head_action_dims)] = 0.0
@@ -266,12 +272,13 @@ class _EvalHooks:
         self.frames[i] = []
         # The report counts steps to success: the first successful step, 1-based.
         first = slot.first_success + 1 if ok else None
-        sq = self.aux_sq[i]
+        sq, sq0 = self.aux_sq[i], self.aux_first[i]
         self.emit(
             EpisodeResult(
                 job.run, job.index, job.seed, ok, slot.steps, first, video, slot.origin,
                 aux_sq_err=None if sq is None else [float(x) for x in sq],
                 aux_predictions=self.aux_n[i],
+                aux_first_sq_err=None if sq0 is None else [float(x) for x in sq0],
             )
         )  # fmt: skip
 
@@ -630,8 +637,9 @@ def evaluate(
 
 
 def _aux_rmse(results: list[EpisodeResult], names: list[str]) -> dict[str, dict[str, float]] | None:
-    """Per-target RMSE of the auxiliary head over all predictions, and over those of the
-    successful and of the failed episodes (a group without predictions is left out)."""
+    """Per-target RMSE of the auxiliary head over all predictions, over those of the
+    successful and of the failed episodes, and over each episode's first prediction (a group
+    without predictions is left out)."""
     scored = [r for r in results if r.aux_sq_err is not None and r.aux_predictions]
     if not scored or len(names) != len(scored[0].aux_sq_err or []):
         return None
@@ -641,6 +649,8 @@ def _aux_rmse(results: list[EpisodeResult], names: list[str]) -> dict[str, dict[
         if rs:
             sq = np.sum([r.aux_sq_err for r in rs], axis=0) / sum(r.aux_predictions for r in rs)
             out[group] = {n: float(np.sqrt(v)) for n, v in zip(names, sq, strict=True)}
+    first = np.mean([r.aux_first_sq_err for r in scored], axis=0)
+    out["first"] = {n: float(np.sqrt(v)) for n, v in zip(names, first, strict=True)}
     return out
 
 
