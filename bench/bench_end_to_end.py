@@ -285,15 +285,17 @@ def main() -> None:
         default=[],
         metavar="KEY=V[,V...]",
         help="Override a key of the task's expert spec for the collection, e.g. "
-        "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets) or "
-        "base_controller=polar (scripted: the smooth base controller).",
+        "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets), "
+        "base_controller=polar (scripted: the smooth base controller) or grasp_yaw=base "
+        "(scripted pick: a grasp that does not follow the cube's yaw).",
     )
     ap.add_argument(
         "--privileged-extra",
         action="append",
         default=[],
         metavar="NAME",
-        help="Add a privileged term to the recorded state, e.g. obj_pose_wrt_base (an "
+        help="Add a privileged term to the recorded state, e.g. obj_pose_wrt_base or its "
+        "parts obj_pos_wrt_base, obj_yaw4_wrt_base (an "
         "ablation: it tells not seeing the object from not imitating the motion); with --set "
         "training.aux_state=[...] it is a training-only target of the auxiliary head instead.",
     )
