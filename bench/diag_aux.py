@@ -1,14 +1,16 @@
 """How well a checkpoint's auxiliary head locates its targets on held-out demonstrations, in the
 targets' own units (meters for a position).
 
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python bench/diag_aux.py CKPT [--raw] [--store PATH]``.
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python bench/diag_aux.py CKPT [--raw] [--store PATH]
+[--at-steps 0,2,5,10]``.
 
 On the validation episodes of the checkpoint's own split (same val_fraction / split seed,
 centre crop, EMA weights unless --raw), every frame's prediction is unnormalized with the
 stored target normalizer and compared with the recorded target. Printed per target: the
 RMSE and the median absolute error over all frames, per fifth of the episode (the cube is
 far in the first fifth, in the gripper in the last), and the RMSE of always predicting the
-validation mean (what a head blind to the images would reach).
+validation mean (what a head blind to the images would reach). With --at-steps, also the
+RMSE over the frames at those episode steps (step 0: the start state, before the robot moved).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ def main() -> None:
     ap.add_argument("--raw", action="store_true")
     ap.add_argument("--store", type=Path, default=None)
     ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--at-steps", default="", help="comma-separated episode steps, e.g. 0,2,5,10")
     args = ap.parse_args()
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
@@ -43,7 +46,7 @@ def main() -> None:
         raise SystemExit(f"{args.checkpoint}: trained without auxiliary targets (aux_state)")
     norm = Normalizer.from_dict(aux)
     ds = pol.validation_dataset(args.store)
-    pred, true, phase = [], [], []
+    pred, true, phase, steps = [], [], [], []
     for start in range(0, len(ds), args.batch):
         idx = np.arange(start, min(start + args.batch, len(ds)))
         batch = ds.get_batch(idx)
@@ -53,7 +56,9 @@ def main() -> None:
         true.append(norm.unnormalize(batch["aux_target"].numpy()))
         lengths = ds.episode_length[batch["episode"].numpy()]
         phase.append(np.minimum(4, 5 * batch["step"].numpy() // lengths))
+        steps.append(batch["step"].numpy())
     p, t, ph = np.concatenate(pred), np.concatenate(true), np.concatenate(phase)
+    step = np.concatenate(steps)
     err = p - t
     blind = t - t.mean(axis=0)
     print(f"{args.checkpoint}: {ds.num_episodes} val episodes, {len(ds)} frames")
@@ -68,6 +73,13 @@ def main() -> None:
         )
     dist = np.linalg.norm(err[:, :3], axis=1) if err.shape[1] >= 3 else np.abs(err[:, 0])
     print(f"error norm of the first {min(3, err.shape[1])} targets: median {np.median(dist):.3f}")
+    names = norm.names or [str(j) for j in range(err.shape[1])]
+    for k in [int(x) for x in args.at_steps.split(",") if x.strip()]:
+        at = step == k
+        if at.any():
+            rmse = np.sqrt(np.mean(err[at] ** 2, axis=0))
+            cols = ", ".join(f"{n} {v:.3f}" for n, v in zip(names, rmse, strict=True))
+            print(f"step {k} ({int(at.sum())} frames): RMSE {cols}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,71 @@
+"""Where the task object is in each camera of a store: in view or not, and how many pixels wide.
+
+Run: ``.venv/bin/python bench/diag_object_in_view.py STORE [--at-steps 0,5,10,20,40]
+[--size-m 0.04]``.
+
+Needs a store that records the object position (`--privileged-extra obj_pos_wrt_base`, or
+obj_pose_wrt_base) and camera poses (format version 2). At each listed episode step, the
+recorded object centre is taken into the camera frame (`cam_pose_wrt_base`), projected with the
+step's intrinsics and checked against the image bounds and the PointMap (occluded: something
+more than 3 cm nearer at that pixel). Printed per camera and step: the share of episodes where
+it is visible, and the median width in pixels of an object `--size-m` wide at its distance.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("store", type=Path)
+    ap.add_argument("--at-steps", default="0,5,10,20,40")
+    ap.add_argument("--size-m", type=float, default=0.04, help="object width (m); the cube's")
+    args = ap.parse_args()
+    from geohat_data.store.reader import open_store
+
+    st = open_store(args.store)
+    names = st.embodiment.state_names
+    for extra in ("obj_pos_wrt_base", "obj_pose_wrt_base"):
+        if f"{extra}_0" in names:
+            cols = [names.index(f"{extra}_{i}") for i in range(3)]
+            break
+    else:
+        raise SystemExit(f"{args.store}: the state records no object position (names: {names})")
+    scale = float(st.attrs.get("pointmap", {}).get("scale", 0.2))
+    state = st.read("state")
+    steps = [int(x) for x in args.at_steps.split(",") if x.strip()]
+    starts, lengths = st.episode_starts, st.episode_lengths
+    for cam in st.cameras:
+        pose = st.read(f"{cam}/cam_pose_wrt_base")
+        K = st.read(f"{cam}/intrinsic_cv")
+        for k in steps:
+            visible, width = [], []
+            for e in range(st.num_episodes):
+                if k >= int(lengths[e]):
+                    continue
+                t = int(starts[e]) + k
+                x, y, z = (np.linalg.inv(pose[t]) @ np.append(state[t, cols], 1.0))[:3]
+                if z <= 0:  # behind the camera
+                    visible.append(False)
+                    continue
+                H, W = st.read(f"{cam}/pointmap_valid", t, t + 1).shape[1:3]
+                u, v = K[t, 0, 0] * x / z + K[t, 0, 2], K[t, 1, 1] * y / z + K[t, 1, 2]
+                inside = 0 <= u < W and 0 <= v < H
+                if inside:
+                    nearest = st.read(f"{cam}/pointmap", t, t + 1)[0, int(v), int(u), 2] / scale
+                    inside = not (0 < nearest < z - 0.03)
+                visible.append(inside)
+                width.append(K[t, 0, 0] * args.size_m / z)
+            print(
+                f"{cam:<6} step {k:>3}: visible in {100 * np.mean(visible):5.1f} % of "
+                f"{len(visible)} episodes; {args.size_m * 100:g} cm is "
+                f"{np.median(width):.1f} px wide (median)"
+            )
+
+
+if __name__ == "__main__":
+    main()
