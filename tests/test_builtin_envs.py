@@ -59,6 +59,29 @@ def _flat(obs: dict[str, Any]) -> dict[str, np.ndarray]:
     return out
 
 
+def _pick_to_success(
+    env: Any, expert: ScriptedExpert, seed: int, at_close: Any, max_steps: int = 200
+) -> tuple[Any, np.ndarray]:
+    """Run the pick expert from `seed` until success: (at_close(obs) at its first close
+    command, (T, 13) its actions). AssertionError if it does not succeed."""
+    obs, _ = env.reset(seed=seed)
+    expert.reset(env, obs, np.array([0]))
+    captured, actions = None, []
+    for _ in range(max_steps):
+        action = expert.act(env, obs)
+        actions.append(action[0].copy())
+        if captured is None and action[0, 7] < 0:
+            captured = at_close(obs)
+        obs, _, _, _, info = env.step(np.clip(action[0], -1, 1))
+        if bool(info["success"][0]):
+            return captured, np.array(actions)
+    raise AssertionError(f"seed {seed}: no success (phase {expert._plans[0].phase})")
+
+
+def _cube_xy_in_base(obs: dict[str, Any]) -> np.ndarray:
+    return obs["extra"]["obj_pose_wrt_base"][0, :2].cpu().numpy().copy()
+
+
 def _hold_rest(env: Any) -> np.ndarray:
     """An action that keeps the gripper where it is (0 would move the fingers to 0.02 m)."""
     action = ZERO.copy()
@@ -296,17 +319,7 @@ def test_standoff_noise_varies_where_the_pick_expert_grasps(envs: Any) -> None:
     env = envs("pick")
 
     def grasp_in_base(expert: ScriptedExpert, seed: int) -> np.ndarray:
-        obs, _ = env.reset(seed=seed)
-        expert.reset(env, obs, np.array([0]))
-        at_close = None
-        for _ in range(200):
-            action = expert.act(env, obs)
-            if at_close is None and action[0, 7] < 0:
-                at_close = obs["extra"]["obj_pose_wrt_base"][0, :2].cpu().numpy().copy()
-            obs, _, _, _, info = env.step(np.clip(action[0], -1, 1))
-            if bool(info["success"][0]):
-                return at_close
-        raise AssertionError(f"seed {seed}: no success (phase {expert._plans[0].phase})")
+        return _pick_to_success(env, expert, seed, _cube_xy_in_base)[0]
 
     noisy = ScriptedExpert(standoff_noise=(0.08, 0.08, 0.15))
     spots = np.stack([grasp_in_base(noisy, seed) for seed in (200, 201, 202)])
@@ -327,18 +340,8 @@ def test_polar_base_controller_drives_smoothly_and_still_succeeds(envs: Any) -> 
     env = envs("pick")
 
     def run(expert: ScriptedExpert, seed: int) -> tuple[float, np.ndarray]:
-        obs, _ = env.reset(seed=seed)
-        expert.reset(env, obs, np.array([0]))
-        yaw_cmd, at_close = [], None
-        for _ in range(200):
-            action = expert.act(env, obs)
-            yaw_cmd.append(float(action[0, 12]))
-            if at_close is None and action[0, 7] < 0:
-                at_close = obs["extra"]["obj_pose_wrt_base"][0, :2].cpu().numpy().copy()
-            obs, _, _, _, info = env.step(np.clip(action[0], -1, 1))
-            if bool(info["success"][0]):
-                return float(np.abs(np.diff(yaw_cmd)).max()), at_close
-        raise AssertionError(f"seed {seed}: no success (phase {expert._plans[0].phase})")
+        at_close, actions = _pick_to_success(env, expert, seed, _cube_xy_in_base)
+        return float(np.abs(np.diff(actions[:, 12])).max()), at_close
 
     for seed in (0, 1):
         polar_jump, polar_close = run(ScriptedExpert(base_controller="polar"), seed)
@@ -359,25 +362,17 @@ def test_base_grasp_yaw_closes_along_the_base_axis_whatever_the_cubes_yaw(envs: 
 
     env = envs("pick")
 
+    def yaws(obs: dict[str, Any]) -> tuple[float, float]:
+        """(finger closing direction, cube yaw) in the base frame; the closing direction is
+        the gripper's y axis (its x axis points down)."""
+        extra = {k: v[0].cpu().numpy() for k, v in obs["extra"].items()}
+        fingers = quat_axis(extra["tcp_pose_wrt_base"][3:], 1)
+        return float(np.arctan2(fingers[1], fingers[0])), float(
+            quat_yaw(extra["obj_pose_wrt_base"][3:])
+        )
+
     def close_yaws(expert: ScriptedExpert, seed: int) -> tuple[float, float]:
-        """(finger closing direction, cube yaw) in the base frame when the fingers first
-        close; the closing direction is the gripper's y axis (its x axis points down)."""
-        obs, _ = env.reset(seed=seed)
-        expert.reset(env, obs, np.array([0]))
-        at_close = None
-        for _ in range(250):
-            action = expert.act(env, obs)
-            if at_close is None and action[0, 7] < 0:
-                extra = {k: v[0].cpu().numpy() for k, v in obs["extra"].items()}
-                fingers = quat_axis(extra["tcp_pose_wrt_base"][3:], 1)
-                at_close = (
-                    float(np.arctan2(fingers[1], fingers[0])),
-                    float(quat_yaw(extra["obj_pose_wrt_base"][3:])),
-                )
-            obs, _, _, _, info = env.step(np.clip(action[0], -1, 1))
-            if bool(info["success"][0]):
-                return at_close
-        raise AssertionError(f"seed {seed}: no success (phase {expert._plans[0].phase})")
+        return _pick_to_success(env, expert, seed, yaws)[0]
 
     def spread(angles: list[float], fold: int) -> float:
         """Circular spread (rad) of angles taken modulo 2 pi / fold."""
