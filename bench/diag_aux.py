@@ -36,15 +36,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from geohat_data.normalize import Normalizer
     from geohat_data.training.checkpoint import load_policy
 
     pol = load_policy(args.checkpoint, device="cpu", use_ema=not args.raw)
-    meta = pol.meta
-    aux = meta["normalizers"].get("aux")
-    if not aux:
+    norm = pol.aux_normalizer
+    if norm is None:
         raise SystemExit(f"{args.checkpoint}: trained without auxiliary targets (aux_state)")
-    norm = Normalizer.from_dict(aux)
     ds = pol.validation_dataset(args.store)
     pred, true, phase, steps = [], [], [], []
     for start in range(0, len(ds), args.batch):
@@ -64,7 +61,8 @@ def main() -> None:
     print(f"{args.checkpoint}: {ds.num_episodes} val episodes, {len(ds)} frames")
     header = " | ".join(f"fifth {k + 1}" for k in range(5))
     print(f"{'target':<22} | {'RMSE':>7} | {'median':>7} | {'blind':>7} | {header}")
-    for j, name in enumerate(norm.names or [str(j) for j in range(err.shape[1])]):
+    names = norm.names or [str(j) for j in range(err.shape[1])]
+    for j, name in enumerate(names):
         fifths = " | ".join(f"{np.sqrt(np.mean(err[ph == k, j] ** 2)):>7.3f}" for k in range(5))
         print(
             f"{name:<22} | {np.sqrt(np.mean(err[:, j] ** 2)):>7.3f} | "
@@ -73,7 +71,6 @@ def main() -> None:
         )
     dist = np.linalg.norm(err[:, :3], axis=1) if err.shape[1] >= 3 else np.abs(err[:, 0])
     print(f"error norm of the first {min(3, err.shape[1])} targets: median {np.median(dist):.3f}")
-    names = norm.names or [str(j) for j in range(err.shape[1])]
     for k in [int(x) for x in args.at_steps.split(",") if x.strip()]:
         at = step == k
         if at.any():
