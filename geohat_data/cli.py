@@ -401,6 +401,21 @@ def tasks(as_json: bool) -> None:
     "K steps, started with probability P per quiet step) while recording the expert's own "
     "action, so the demonstrations include corrections.",
 )
+@click.option(
+    "--dagger-policy",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="DAgger: this trained checkpoint (from `geohat-data train`) drives each episode while "
+    "the expert's action at every visited state is recorded as the label; failed episodes are "
+    "kept too. Train on the demonstrations and this store together.",
+)
+@click.option(
+    "--dagger-beta",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="DAgger: the share of episodes the expert drives instead (drawn from each seed).",
+)
 @mshab_run_options()
 @ray_options()
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -423,6 +438,8 @@ def collect(
     allow_uneven_scenes: bool,
     check: bool,
     action_noise: str | None,
+    dagger_policy: Path | None,
+    dagger_beta: float,
     ray_opts: Any,
     no_progress: bool,
 ) -> None:
@@ -441,6 +458,7 @@ def collect(
         plan_collection,
     )
     from geohat_data.sim.collector import collect as run_collect
+    from geohat_data.sim.driver import parse_driver
     from geohat_data.sim.mshab_env import MSHABRequirementsError
     from geohat_data.sim.runtime import plan_run
     from geohat_data.store.lock import StoreLockedError
@@ -448,6 +466,7 @@ def collect(
 
     try:
         noise = parse_action_noise(action_noise)
+        driver = parse_driver(None if dagger_policy is None else str(dagger_policy), dagger_beta)
         jobs = plan_collection(
             task_name,
             out=out,
@@ -461,6 +480,7 @@ def collect(
             num_envs=num_envs,
             check_requirements=not check,
             action_noise=noise,
+            driver=driver,
         )
     except MSHABRequirementsError as exc:
         _fail(str(exc))

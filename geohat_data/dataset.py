@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import re
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -241,6 +241,8 @@ class GeoHATDataset(Dataset):
         config: the loader knobs (DatasetConfig); keyword arguments override its fields, e.g.
             `GeoHATDataset(store, split="val", horizon=8)`.
         progress: show a tqdm bar while loading (None: only when loading takes over 2 s).
+        normalizers: normalize with these statistics (a checkpoint's, `normalizers_dict()`
+            form, to fine-tune it on other data) instead of the stores' pooled min / max.
     """
 
     def __init__(
@@ -249,6 +251,7 @@ class GeoHATDataset(Dataset):
         config: DatasetConfig | None = None,
         *,
         progress: bool | None = None,
+        normalizers: Mapping[str, Any] | None = None,
         **overrides: Any,
     ) -> None:
         self.config = (config or DatasetConfig()).replace(**overrides)
@@ -310,6 +313,8 @@ class GeoHATDataset(Dataset):
         self.action_normalizer = Normalizer(
             pooled["action"]["min"], pooled["action"]["max"], self.embodiment.action_names
         )
+        if normalizers is not None:
+            self._use_normalizers(normalizers)
         self.action_normalization = ActionNormalizer(
             self.action_normalizer, self.embodiment.arm_dims, self.embodiment.base_dims
         )
@@ -328,6 +333,30 @@ class GeoHATDataset(Dataset):
         if self.cache == "mmap":
             self._store_row_offsets = np.cumsum([0] + [b - a for _, a, b in self._runs])
         self._finish_lowdim()
+
+    def _use_normalizers(self, normalizers: Mapping[str, Any]) -> None:
+        """Normalize with given statistics (a checkpoint's normalizers_dict, to fine-tune it on
+        other data) instead of the stores'; ValueError when their names differ."""
+        given = {
+            "state": (Normalizer.from_dict(normalizers["state"]), self.state_normalizer),
+            "action": (Normalizer.from_dict(normalizers["action"]), self.action_normalizer),
+        }
+        if self.aux_normalizer is not None or "aux" in normalizers:
+            if self.aux_normalizer is None or "aux" not in normalizers:
+                raise ValueError(
+                    "normalizers: the auxiliary targets differ (given "
+                    f"{'aux' in normalizers}, this dataset's aux_state {self.config.aux_state})"
+                )
+            given["aux"] = (Normalizer.from_dict(normalizers["aux"]), self.aux_normalizer)
+        for key, (new, own) in given.items():
+            if list(new.names or []) != list(own.names or []):
+                raise ValueError(
+                    f"normalizers: the given {key} dims {list(new.names or [])[:4]}... differ "
+                    f"from this dataset's {list(own.names or [])[:4]}..."
+                )
+        self.state_normalizer, self.action_normalizer = given["state"][0], given["action"][0]
+        if "aux" in given:
+            self.aux_normalizer = given["aux"][0]
 
     # ----------------------------------------------------------------------- index
     def _build_index(self, stores: Sequence[DatasetStore]) -> None:

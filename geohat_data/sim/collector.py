@@ -26,6 +26,13 @@ velocity dims, while the recorded action stays the expert's own (clipped) one. T
 closed-loop controller over privileged state, corrects the deviation the noise causes, so the
 demonstrations show the corrective actions of states slightly off the expert's own path: the
 states a learned policy drifts into. Each episode's noise is drawn from its seed.
+
+DAgger (`RolloutSpec.driver`, `collect --dagger-policy CKPT`; Ross et al. 2011): a trained
+policy drives the episode (`driver.PolicyDriver`; the expert with probability beta, drawn
+from the seed) and the recorded action at each state is the expert's, which also runs at
+every step; every episode is kept, since the failed ones hold the states the policy needs
+labels for. Each episode's meta says who drove it ("actor") and that its actions are labels
+("action_is": "expert_label").
 """
 
 from __future__ import annotations
@@ -89,6 +96,10 @@ class RolloutSpec:
     # {"arm": std, "base": std, "corr_steps": k, "burst_prob": p} in normalized action units;
     # None = execute the expert's action as is.
     action_noise: dict[str, float] | None = None
+    # DAgger (`driver.parse_driver`, `collect --dagger-policy`): {"checkpoint": path, "beta": b};
+    # a trained policy drives each episode (the expert with probability beta), the expert's
+    # action is recorded at every state, and every episode is kept, failed or not.
+    driver: dict[str, Any] | None = None
 
     @property
     def sim_backend(self) -> str:
@@ -129,6 +140,8 @@ class RolloutResult:
     # The episode's identity where a planner records one (MS-HAB: [bci, tpi, ssi]).
     key: tuple[int, ...] | None = None
     scene: str | None = None
+    actor: str = "expert"  # who drove the episode: "expert", or "policy" (DAgger)
+    reached_success: bool = False  # the success flag was set (kept or not)
 
 
 def rollout_spec_for_task(
@@ -372,14 +385,23 @@ class _CollectHooks:
     episode filter judges, results go to `emit`."""
 
     def __init__(
-        self, env: Any, expert: Any, spec: RolloutSpec, emit: Callable[[RolloutResult], None]
+        self,
+        env: Any,
+        expert: Any,
+        spec: RolloutSpec,
+        emit: Callable[[RolloutResult], None],
+        driver: Any = None,
     ) -> None:
         num_envs = num_envs_of(env)
         self.env, self.expert, self.spec, self.emit = env, expert, spec, emit
+        # DAgger: the policy (driver.PolicyDriver) executes, the expert labels.
+        self.driver = driver
+        self.actors = ["expert"] * num_envs
         self.recorder = FrameRecorder(
             num_envs, spec.cameras, list(spec.state_terms), list(spec.privileged_extras)
         )
-        self.filter_type = spec.episode_filter.get("type", "success")
+        # A DAgger collection keeps every episode: its failures hold the states it is for.
+        self.filter_type = "none" if driver is not None else spec.episode_filter.get("type", "success")
         self.judge = _label_judge(spec, env) if self.filter_type == "mshab_label" else None
         self.history = InfoHistory(num_envs) if self.judge is not None else None
         self.clipped = np.zeros(num_envs, dtype=np.int64)
@@ -396,6 +418,13 @@ class _CollectHooks:
         if self.noise is not None:
             for i, slot in started_slots.items():
                 self.noise.reset(i, int(slot.job))
+        if self.driver is not None:
+            from geohat_data.sim.driver import episode_actor
+
+            for i, slot in started_slots.items():
+                self.actors[i] = episode_actor(int(slot.job), self.driver.beta)
+            driven = [i for i in started if self.actors[i] == "policy"]
+            self.driver.start(driven, [int(started_slots[i].job) for i in driven])
         if self.history is not None:
             self.history.begin(started)
             self.history.trim(self.running)
@@ -404,6 +433,16 @@ class _CollectHooks:
         raw = np.asarray(self.expert.act(self.env, obs), dtype=np.float32)
         executed, clipped = executed_actions(raw.reshape(len(self.clipped), -1), self.spec)
         self.clipped += clipped
+        if self.driver is not None:
+            # DAgger: the expert's action is the label; the policy's is executed.
+            self.expert_actions = executed
+            driven = [i for i in active if self.actors[i] == "policy"]
+            if not driven:
+                return executed
+            policy_actions, _ = executed_actions(self.driver.act(obs, driven), self.spec)
+            out = executed.copy()
+            out[driven] = policy_actions[driven]
+            return out
         if self.noise is None:
             return executed
         # DART: the env executes a perturbed action, the expert's own is recorded.
@@ -413,7 +452,8 @@ class _CollectHooks:
     def on_step(
         self, actions: np.ndarray, obs: Any, info: Any, success: np.ndarray, active: list[int]
     ) -> None:
-        recorded = actions if self.noise is None else self.expert_actions
+        relabelled = self.noise is not None or self.driver is not None
+        recorded = self.expert_actions if relabelled else actions
         self.recorder.act(recorded, success, active)
         if self.history is not None:
             self.history.append(info)
@@ -444,6 +484,11 @@ class _CollectHooks:
         }
         if spec.action_noise:
             meta["action_noise"] = dict(spec.action_noise)
+        if self.driver is not None:
+            # action[t] is what the expert would have done at state t, not what was executed.
+            meta["actor"] = self.actors[i]
+            meta["action_is"] = "expert_label" if self.actors[i] == "policy" else "executed"
+            meta["driver"] = self.driver.describe()
         if label is not None:
             meta["mshab_label"] = label
         key = scene = None
@@ -454,7 +499,12 @@ class _CollectHooks:
         episode = self.recorder.finish(i, last, meta) if keep else None
         self.recorder.clear([i])
         self.running.discard(i)
-        self.emit(RolloutResult(int(slot.job), keep, slot.steps, k, episode, reason, key, scene))
+        self.emit(
+            RolloutResult(
+                int(slot.job), keep, slot.steps, k, episode, reason, key, scene,
+                actor=self.actors[i], reached_success=k is not None,
+            )
+        )  # fmt: skip
 
 
 # The episode identity of a planner's origin record (MS-HAB: scene, task plan, spawn).
@@ -468,14 +518,16 @@ def run_rollouts(
     next_seed: Callable[[], int | None],
     emit: Callable[[RolloutResult], None],
     planner: Any = None,
+    driver: Any = None,
 ) -> int:
     """Roll out episodes on every env of a (batched) env until `next_seed` returns None and all
     running episodes are done (`rollout.run_episodes`). `planner` (see `make_planner`) chooses
-    each reset's episodes and says where they came from. Returns the env steps taken (of envs
-    with work)."""
+    each reset's episodes and says where they came from; `driver` (a `driver.PolicyDriver`,
+    DAgger) executes its policy's actions while the expert's are recorded. Returns the env
+    steps taken (of envs with work)."""
     return run_episodes(
         env,
-        _CollectHooks(env, expert, spec, emit),
+        _CollectHooks(env, expert, spec, emit, driver),
         next_seed,
         int,
         max_steps=spec.max_steps,
@@ -499,10 +551,16 @@ class CollectSession:
         # The expert runs where the sim's tensors are (the GPU for the GPU sim).
         self.expert = make_expert(spec.expert, device=str(self.env.unwrapped.device))
         self.planner = make_planner(spec, exclude)
+        self.driver = None
+        if spec.driver is not None:
+            from geohat_data.sim.driver import PolicyDriver
+
+            self.driver = PolicyDriver(spec.driver, spec, num_envs_of(self.env))
         self.control_hz = getattr(self.env.unwrapped, "control_freq", None)
 
     def ready(self) -> dict[str, Any]:
-        return self.expert.describe()
+        out = self.expert.describe()
+        return out if self.driver is None else {**out, "dagger_driver": self.driver.describe()}
 
     def run(self, job: int | list[int]) -> list[tuple[str, RolloutResult]]:
         todo = [job] if isinstance(job, int) else list(job)
@@ -520,6 +578,7 @@ class CollectSession:
             lambda: todo.pop(0) if todo else None,
             emit,
             self.planner,
+            self.driver,
         )
         return out
 
@@ -549,6 +608,9 @@ class CollectReport:
     warnings: list[str] = field(default_factory=list)
     # Ray runs: actors alive per host, as last reported.
     workers_alive: dict[str, int] = field(default_factory=dict)
+    # DAgger: episodes the policy drove this run, and how many of them reached success.
+    driven: int = 0
+    driven_successes: int = 0
 
     @property
     def success_rate(self) -> float | None:
@@ -557,13 +619,21 @@ class CollectReport:
     def summary(self) -> str:
         rate = f"{100 * self.success_rate:.1f} %" if self.success_rate is not None else "-"
         sps = self.env_steps / self.wall_s if self.wall_s else 0.0
+        # A DAgger run keeps every attempt: its success figure is the policy's, below.
+        rate_text = "" if self.driven else f", expert success rate {rate}"
         text = (
             f"{self.path}: {self.committed}/{self.wanted} episodes ({self.added} new); "
-            f"this run {self.attempts} attempts, expert success rate {rate}, "
+            f"this run {self.attempts} attempts{rate_text}, "
             f"{self.env_steps} env steps at {sps:.1f} steps/s"
         )
         if self.duplicates:
             text += f"; {self.duplicates} duplicate episode(s) dropped"
+        if self.driven:
+            text += (
+                f"; DAgger: the policy drove {self.driven} episode(s) (all kept, labelled by the "
+                f"expert) and succeeded in {self.driven_successes} "
+                f"({100 * self.driven_successes / self.driven:.1f} %)"
+            )
         if self.episodes_per_scene:
             counts = sorted(self.episodes_per_scene.values())
             text += (
@@ -656,14 +726,17 @@ class _Ledger:
     the seeds and episodes already tried (never repeated), episodes per scene. Seeded from the
     store's `collection` attribute and committed episodes, so a resumed run goes on from them."""
 
-    RUN_KEYS = ("seed_start", "shard", "num_shards", "env_id", "action_noise")
+    RUN_KEYS = ("seed_start", "shard", "num_shards", "env_id", "action_noise", "driver")
 
     def __init__(self, record: dict[str, Any], prior: Any, metas: list[dict[str, Any]]) -> None:
         prior = prior or {}
         self.record = record
         self.failed: list[int] = list(prior.get("failed_seeds", []))
         self.failed_keys: list[list[int]] = [list(k) for k in prior.get("failed_episodes", [])]
-        self.history = {k: int(prior.get(k, 0)) for k in ("attempts", "failures", "duplicates")}
+        self.history = {
+            k: int(prior.get(k, 0))
+            for k in ("attempts", "failures", "duplicates", "driven", "driven_successes")
+        }
         self.start = dict(self.history)
         self.done_seeds = {int(m["seed"]) for m in metas if "seed" in m} | set(self.failed)
         self.seen_keys = {k for k in map(_episode_key, metas) if k is not None}
@@ -699,6 +772,11 @@ class _Ledger:
             return False
         if result.key is not None:
             self.seen_keys.add(result.key)
+        if result.actor == "policy":
+            report.driven += 1
+            report.driven_successes += int(result.reached_success)
+            self.history["driven"] += 1
+            self.history["driven_successes"] += int(result.reached_success)
         keep = result.success and report.accepted < wanted
         if keep:
             report.accepted += 1
@@ -770,7 +848,10 @@ def collect(
         "num_shards": num_shards,
         "max_steps": spec.max_steps,
         "action_noise": spec.action_noise,
+        "driver": spec.driver,
     }
+    if spec.driver is not None and spec.action_noise:
+        raise ValueError("DAgger (--dagger-policy) and DART (--action-noise) do not combine")
     t_start = time.perf_counter()
     with EpisodeWriter(
         out,
@@ -934,7 +1015,10 @@ def _collect_in_process(
         handle(result)
 
     try:
-        run_rollouts(session.env, session.expert, spec, next_seed, on_result, session.planner)
+        run_rollouts(
+            session.env, session.expert, spec, next_seed, on_result, session.planner,
+            session.driver,
+        )  # fmt: skip
     finally:
         session.close()
     return report.expert
@@ -1081,12 +1165,13 @@ def plan_collection(
     num_envs: int | None = None,
     check_requirements: bool = True,
     action_noise: dict[str, float] | None = None,
+    driver: dict[str, Any] | None = None,
 ) -> list[CollectJob]:
     """The stores a `collect` of a task or pool writes (one per task; default
     data/<task>.zarr, a pool's into the folder `out`), each checked before anything is made:
     MS-HAB requirements (MSHABRequirementsError, unless `check_requirements` is False, as for
     `--check`, which reports them itself) and the env batching (ValueError). `action_noise`
-    (`parse_action_noise`) goes into every spec.
+    (`parse_action_noise`) and `driver` (`driver.parse_driver`, DAgger) go into every spec.
     ConfigError for an unknown task or a bad --split / --expert-type."""
     from geohat_data.sim.tasks import load_catalog
 
@@ -1110,6 +1195,8 @@ def plan_collection(
         )
         if action_noise is not None:
             spec = replace(spec, action_noise=dict(action_noise))
+        if driver is not None:
+            spec = replace(spec, driver=dict(driver))
         jobs.append(CollectJob(task, spec, target))
     if check_requirements:
         for job in jobs:

@@ -205,7 +205,8 @@ class RunnablePolicy:
     def training_seeds(self) -> dict[str, set[int]]:
         """Seeds of the training stores' episodes, per task."""
         out: dict[str, set[int]] = {}
-        for d in self.run.datasets:
+        # A fine-tuned run also learned from the data of the checkpoint it started from.
+        for d in [*self.run.datasets, *self.run.init_from.get("datasets", [])]:
             out.setdefault(str(d.get("task")), set()).update(int(s) for s in d.get("seeds", []))
         return out
 

@@ -144,6 +144,14 @@ def _devices(value: str) -> int | str:
     help="Keep every training/checkpoint_every_steps checkpoint (checkpoints/stepNNNNNNN.ckpt), "
     "to evaluate success against training time; default: last.ckpt and best.ckpt only.",
 )
+@click.option(
+    "--init-from",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="Fine-tune: start from this checkpoint's (EMA) weights with a fresh optimizer and "
+    "schedule, normalizing with its statistics (e.g. after adding DAgger episodes); use its "
+    "config and --set values.",
+)
 @click.option("--no-resume", is_flag=True, help="Refuse to continue a run already in --out.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def train_cmd(
@@ -163,6 +171,7 @@ def train_cmd(
     backbone_weights: Path | None,
     cache: str,
     keep_checkpoints: bool,
+    init_from: Path | None,
     no_resume: bool,
     no_progress: bool,
 ) -> None:
@@ -194,6 +203,7 @@ def train_cmd(
             resume=not no_resume,
             progress=not no_progress,
             keep_checkpoints=keep_checkpoints,
+            init_from=init_from,
         )
     except KeyboardInterrupt:
         click.echo(f"\ninterrupted: rerun the same command to resume from {out_dir}", err=True)

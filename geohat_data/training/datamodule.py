@@ -10,7 +10,7 @@ DistributedSampler is switched off for this loader: it would split samples, not 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -111,11 +111,13 @@ class GeoHATDataModule(pl.LightningDataModule):
         num_workers: int = 1,
         cache: Literal["auto", "ram", "mmap"] = "auto",
         progress: bool | None = None,
+        normalizers: Mapping[str, Any] | None = None,
         **data_overrides: Any,
     ) -> None:
         """`data`: the loader knobs (DatasetConfig; keyword arguments override its fields, e.g.
         horizon=8); the train split crops randomly unless data.random_crop is False, the
-        validation split always takes the centre crop. cache "auto": `choose_cache`."""
+        validation split always takes the centre crop. cache "auto": `choose_cache`.
+        normalizers: fixed statistics (a checkpoint's, to fine-tune it) instead of the stores'."""
         super().__init__()
         paths = [dataset_paths] if isinstance(dataset_paths, (str, Path)) else list(dataset_paths)
         if not paths:
@@ -127,6 +129,7 @@ class GeoHATDataModule(pl.LightningDataModule):
         self.num_workers = int(num_workers)
         self.cache = cache
         self.progress = progress
+        self.normalizers = normalizers
         self.train_set: GeoHATDataset | None = None
         self.val_set: GeoHATDataset | None = None
         self._loaders: list[GeoHATLoader] = []
@@ -178,6 +181,7 @@ class GeoHATDataModule(pl.LightningDataModule):
             self.dataset_paths,
             data.replace(split="train", random_crop=data.random_crop is not False),
             progress=self.progress,
+            normalizers=self.normalizers,
         )
         if len(self.train_set) == 0:
             raise ValueError(
@@ -194,6 +198,7 @@ class GeoHATDataModule(pl.LightningDataModule):
                     depth_dropout_fraction=0.0,
                 ),
                 progress=self.progress,
+                normalizers=self.normalizers,
             )
             self.val_set = val if len(val) else None
         self.resolved_cache = cache

@@ -34,7 +34,9 @@ class RunMeta:
     GeoHATDataset.normalizers_dict() (state / action min-max, arm_dims, base_dims, embodiment);
     datasets: per store path, task, episodes, steps and the seeds of its episodes; split: the
     train / val split; policy: the policy class (`policy.factory.make_policy`); aux_dim: the
-    training-only targets of the auxiliary head (training.aux_state; 0: none)."""
+    training-only targets of the auxiliary head (training.aux_state; 0: none); init_from: the
+    checkpoint a fine-tuning run started from (path, global_step, train_elapsed_s and its
+    datasets; empty for a run from scratch)."""
 
     model: PolicyConfig
     training: TrainingConfig
@@ -52,6 +54,7 @@ class RunMeta:
     description: str = ""
     policy: str = "geohat"
     aux_dim: int = 0
+    init_from: dict[str, Any] = field(default_factory=dict)
 
     @property
     def horizon(self) -> int:
@@ -87,6 +90,7 @@ class RunMeta:
             "split": self.split,
             "policy": self.policy,
             "aux_dim": int(self.aux_dim),
+            "init_from": dict(self.init_from),
         }
 
     @classmethod
@@ -117,4 +121,5 @@ class RunMeta:
             description=str(d.get("description", "")),
             policy=str(d.get("policy", "geohat")),
             aux_dim=int(d.get("aux_dim", 0)),
+            init_from=dict(d.get("init_from") or {}),
         )

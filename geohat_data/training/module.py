@@ -93,6 +93,16 @@ class GeoHATLitModule(pl.LightningModule):
         self._elapsed_before_s = 0.0
         self._fit_t0: float | None = None
 
+    def start_from(self, loaded: Any) -> None:
+        """Fine-tuning: the policy takes a checkpoint's EMA weights (its raw ones without EMA)
+        and the EMA restarts from them (`checkpoint.LoadedCheckpoint` of the same model)."""
+        from geohat_data.training.checkpoint import policy_from_checkpoint
+
+        source = policy_from_checkpoint(loaded, use_ema=True)
+        self.policy.load_state_dict(source.state_dict())
+        if self.ema is not None:
+            self.ema = make_ema(self._trainable, self.training_cfg.ema)
+
     @property
     def trainable(self) -> list[torch.nn.Parameter]:
         """The trained parameters, in named_parameters order (what the optimizer and EMA see)."""

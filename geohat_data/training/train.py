@@ -181,6 +181,40 @@ def _check_resume(last: Path, meta: Mapping[str, Any]) -> int:
     return loaded.global_step
 
 
+def _read_init(path: str | Path, cfg: Mapping[str, Any]) -> Any:
+    """The checkpoint a fine-tuning run starts from; ConfigError unless the run's model config
+    is the checkpoint's."""
+    from geohat_data.policy.config import PolicyConfig
+    from geohat_data.training.checkpoint import read_checkpoint
+
+    init = read_checkpoint(path)
+    diffs = _differences(
+        _without_weights(init.meta.get("model_config")),
+        _without_weights(PolicyConfig.from_dict(cfg["model"]).to_dict()),
+        "model/",
+    )
+    if diffs:
+        shown = "\n  ".join(diffs[:12])
+        raise ConfigError(
+            f"--init-from {path}: the model config differs from the checkpoint's:\n  {shown}\n"
+            "fine-tune with the checkpoint's config (--config and --set as when it was trained)"
+        )
+    return init
+
+
+def _check_init_fits(init: Any, meta: Mapping[str, Any]) -> None:
+    """ConfigError when the data's dimensions, cameras or horizon differ from the checkpoint's."""
+    diffs = []
+    for key in _RUN_KEYS:
+        if key != "model_config":
+            diffs += _differences(init.meta.get(key), meta.get(key), f"{key}/")
+    if diffs:
+        raise ConfigError(
+            f"--init-from {init.path}: this run's data or training setup differs from the "
+            f"checkpoint's: {'; '.join(diffs[:6])}"
+        )
+
+
 class RunMonitor:
     """Callback (built lazily, Lightning is imported inside): loss history and throughput."""
 
@@ -244,6 +278,7 @@ def train(
     max_time_s: float | None = None,
     keep_checkpoints: bool = False,
     callbacks: Sequence[Any] = (),
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train GeoHAT on `dataset_paths` with `config` (a pipelines/train name, a file, or a dict
     from `load_train_config`), writing checkpoints under `out_dir`.
@@ -270,6 +305,10 @@ def train(
         keep_checkpoints: keep every checkpoint_every_steps checkpoint as
             checkpoints/stepNNNNNNN.ckpt (to evaluate success against training time); by
             default only last.ckpt (and best.ckpt) remain.
+        init_from: fine-tune: start from this checkpoint's EMA weights (a fresh optimizer,
+            schedule and EMA) and normalize with its statistics, so its policy and the new one
+            read the same units; the model config must be the checkpoint's. The run's meta
+            records it (`init_from`), and its training seeds count as seen in `evaluate`.
 
     Returns a TrainResult; the checkpoint alone rebuilds the policy (`load_policy`).
     """
@@ -302,20 +341,43 @@ def train(
     for p in paths:
         if not p.exists():
             raise FileNotFoundError(f"{p}: no such dataset")
+    init = _read_init(init_from, cfg) if init_from is not None else None
     world = _expected_world_size(devices, accelerator) * max(1, int(num_nodes))
     if cache == "auto":
         cache = choose_cache(paths, training.data.cameras, world_size=world)
     dm = GeoHATDataModule.from_config(
-        paths, training, cache=cache, cache_dir=cache_dir, progress=None if progress else False
+        paths,
+        training,
+        cache=cache,
+        cache_dir=cache_dir,
+        progress=None if progress else False,
+        normalizers=init.meta["normalizers"] if init is not None else None,
     )
-    dm.setup("fit")
+    try:
+        dm.setup("fit")
+    except ValueError as exc:
+        if init is None:
+            raise
+        raise ConfigError(f"--init-from {init.path}: {exc}") from None
     meta = run_meta(dm, cfg, config_name, training, paths)
+    if init is not None:
+        _check_init_fits(init, meta.to_dict())
+        meta.init_from = {
+            "path": str(init.path.resolve()),
+            "global_step": init.global_step,
+            "train_elapsed_s": init.train_elapsed_s,
+            "datasets": list(init.meta.get("datasets", [])),
+        }
     start_step = _check_resume(last, meta.to_dict()) if last.exists() else 0
 
     pl_seed(training.seed + start_step)
     module = GeoHATLitModule(
-        meta, val_sample_batches=val_sample_batches, load_pretrained=not start_step
+        meta,
+        val_sample_batches=val_sample_batches,
+        load_pretrained=not start_step and init is None,
     )
+    if init is not None and not start_step:
+        module.start_from(init)
     out.mkdir(parents=True, exist_ok=True)
     if not (out / "run.json").exists():
         summary = meta.to_dict()

@@ -1,0 +1,159 @@
+"""One DAgger round on top of a `bench_end_to_end.py` run: the run's policy drives, the scripted
+expert labels, the policy is fine-tuned on the demonstrations plus the labelled episodes, and
+the result is evaluated like the end-to-end bench. Run by hand, not in CI.
+
+Run: ``PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python bench/bench_dagger.py --workdir W
+--dagger-episodes 150 --steps 5000 [--beta 0] [--lr 5e-4] [the end-to-end run's --set,
+--expert-set, --privileged-extra, --batch-size, --train-devices] [--episodes 50 --runs 3]``
+where W is a finished ``bench_end_to_end.py --variants geohat --workdir W`` run.
+
+Steps (each resumable: rerunning with the same arguments reuses what is done):
+1. `collect` with the driver W/train_geohat/checkpoints/last.ckpt (`--dagger-policy`):
+   --dagger-episodes episodes from seed --seed-start (5,000,000: disjoint from the
+   demonstrations' 0.. and the evaluation's 10,000,000..) into W/dagger_r1.zarr, every episode
+   kept, the expert's action recorded at every state.
+2. `train --init-from` that checkpoint on W's demonstrations plus W/dagger_r1.zarr for --steps
+   steps (a fresh warmup + cosine schedule peaking at --lr; DDP with --train-devices) into
+   W/train_dagger_r1.
+3. `evaluate` it on --runs x --episodes unseen seeds (from 10,000,000, the end-to-end bench's).
+
+Prints the DAgger episodes' policy success (the round-1 policy on the DAgger seeds), the
+fine-tuning's steps and minutes, the training minutes of both rounds together (the issue's
+30-minute budget), and the success rate (mean +- std over runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def _spec(args: argparse.Namespace, driver: dict[str, Any]) -> tuple[Any, Any]:
+    """The end-to-end run's rollout spec (its extras and expert settings) with the driver, and
+    the registered task it is evaluated on."""
+    from geohat_data.sim.collector import rollout_spec_for_task
+    from geohat_data.sim.tasks import get_task
+
+    task = eval_task = get_task(args.task)
+    if args.privileged_extra:
+        task = task.replace(
+            state={"privileged_extras": [*task.privileged_extras, *args.privileged_extra]}
+        )
+    spec = rollout_spec_for_task(task)
+    expert = dict(spec.expert)
+    for item in args.expert_set:
+        key, _, value = item.partition("=")
+        values = [yaml.safe_load(v) for v in value.split(",")]
+        expert[key] = values if len(values) > 1 else values[0]
+    return dataclasses.replace(spec, expert=expert, driver=driver), eval_task
+
+
+def _fine_tune(args: argparse.Namespace, stores: list[Path], init: Path, out: Path) -> dict:
+    n = args.train_devices
+    cmd = [
+        sys.executable, "-m", "geohat_data.cli", "train", "--config", args.config,
+        "--out", str(out), "--max-steps", str(args.steps), "--init-from", str(init),
+        "--batch-size", str(args.batch_size // n), "--accelerator", "cpu", "--devices", str(n),
+        "--no-progress", "--max-minutes", str(1.2 * args.minutes),
+    ]  # fmt: skip
+    if n > 1:
+        cmd += ["--strategy", "ddp"]
+    for store in stores:
+        cmd += ["--dataset", str(store)]
+    for item in [*args.set, f"training.optimizer.lr={args.lr}"]:
+        cmd += ["--set", item]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    subprocess.run(cmd, env=env, check=True)
+    return json.loads((out / "train_summary.json").read_text())
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--workdir", type=Path, required=True, help="A bench_end_to_end.py run.")
+    p.add_argument("--task", default="builtin_pick_cube")
+    p.add_argument("--dagger-episodes", type=int, default=150)
+    p.add_argument("--beta", type=float, default=0.0, help="Share of expert-driven episodes.")
+    p.add_argument("--seed-start", type=int, default=5_000_000)
+    p.add_argument("--steps", type=int, default=5000, help="Fine-tuning steps.")
+    p.add_argument("--minutes", type=float, default=12.0, help="Fine-tuning time cap / 1.2.")
+    p.add_argument("--lr", type=float, default=5e-4, help="Peak learning rate of the fine-tuning.")
+    p.add_argument("--config", default="geohat_cpu_tiny")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--expert-set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--privileged-extra", action="append", default=[])
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--train-devices", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args()
+
+    from geohat_data.sim.collector import collect
+    from geohat_data.sim.driver import parse_driver
+    from geohat_data.training import evaluate
+    from geohat_data.training.checkpoint import read_checkpoint
+
+    work = args.workdir
+    init = work / "train_geohat" / "checkpoints" / "last.ckpt"
+    demos = work / f"{args.task}.zarr"
+    dagger = work / "dagger_r1.zarr"
+    spec, eval_task = _spec(args, parse_driver(str(init), args.beta))
+    t = time.perf_counter()
+    report = collect(
+        spec,
+        dagger,
+        episodes=args.dagger_episodes,
+        workers=args.workers,
+        seed_start=args.seed_start,
+        progress=not args.no_progress,
+    )
+    print(f"[dagger collect] {report.summary()} ({time.perf_counter() - t:.0f} s)")
+    run = work / "train_dagger_r1"
+    if (run / "train_summary.json").exists():
+        summary = json.loads((run / "train_summary.json").read_text())
+    else:
+        summary = _fine_tune(args, [demos, dagger], init, run)
+    round1_min = (read_checkpoint(init).train_elapsed_s or 0.0) / 60
+    ckpt = run / "checkpoints" / "last.ckpt"
+    round2_min = (read_checkpoint(ckpt).train_elapsed_s or 0.0) / 60
+    print(
+        f"[fine-tune] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s, "
+        f"val action MSE {summary['val_action_mse']}; training {round1_min:.1f} + "
+        f"{round2_min:.1f} = {round1_min + round2_min:.1f} min"
+    )
+    ev = evaluate(
+        ckpt,
+        eval_task,
+        episodes=args.episodes,
+        runs=args.runs,
+        workers=args.workers,
+        progress=not args.no_progress,
+        json_out=work / "eval_dagger_r1.json",
+    )
+    print(f"[dagger r1] {ev.summary()}")
+    results = {
+        "dagger_episodes": args.dagger_episodes,
+        "beta": args.beta,
+        "driven": report.driven,
+        "driven_successes": report.driven_successes,
+        "fine_tune": summary,
+        "train_minutes": [round1_min, round2_min],
+        "eval": {"mean": ev.mean, "std": ev.std, "per_run": ev.per_run},
+    }
+    (work / "results_dagger_r1.json").write_text(json.dumps(results, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
