@@ -222,3 +222,24 @@ def test_fine_tuning_starts_from_the_checkpoint_in_its_units(
         train([demos], "geohat_cpu_tiny", tmp_path / "bad", max_steps=1, batch_size=8,
               num_workers=0, progress=False, init_from=checkpoint,
               overrides={"model.fusion": "addition"})  # fmt: skip
+
+
+def test_the_driver_builds_the_policys_own_state_not_the_recorded_one(checkpoint: Path) -> None:
+    """A DAgger store may record an extra the policy never sees (an auxiliary target): the
+    driver builds its input from the policy's state names."""
+    from geohat_data.sim.driver import PolicyDriver
+    from geohat_data.sim.runtime import make_env
+
+    task = get_task(TASK)
+    task = task.replace(state={"privileged_extras": [*task.privileged_extras, "obj_pos_wrt_base"]})
+    spec = dataclasses.replace(rollout_spec_for_task(task), driver=_dagger_spec(checkpoint).driver)
+    driver = PolicyDriver(spec.driver, spec, 1)
+    env = make_env(spec)
+    try:
+        obs, _ = env.reset(seed=3)
+        driver.start([0], [3])
+        action = driver.act(obs, [0])
+    finally:
+        env.close()
+    assert action.shape == (1, 13) and np.isfinite(action).all()
+    assert driver.policy.converter.state(obs).shape[-1] == len(driver.policy.state_names)

@@ -67,13 +67,17 @@ class PolicyDriver:
                 f"--dagger-policy {driver['checkpoint']}: needs cameras {missing}; task "
                 f"'{spec.task}' records {names}"
             )
-        self.policy.set_converter(
-            self.policy.make_converter(
+        # The policy's state is built from its own state names, not the recorded state: a
+        # policy trained with an extra as an auxiliary target only does not see it.
+        try:
+            converter = self.policy.make_converter(spec.cameras)
+        except ValueError:  # state names outside the term convention: the recorded state's
+            converter = self.policy.make_converter(
                 spec.cameras,
                 state_terms=list(spec.state_terms),
                 privileged_extras=list(spec.privileged_extras),
             )
-        )
+        self.policy.set_converter(converter)
         self.policy.reset(num_envs=num_envs)
         self.generator = torch.Generator(device="cpu")
 
