@@ -98,6 +98,12 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--collect-only",
+        action="store_true",
+        help="Stop after the DAgger collection (e.g. while another run trains); rerun without "
+        "it to fine-tune and evaluate.",
+    )
     args = p.parse_args()
 
     from geohat_data.sim.collector import collect
@@ -120,6 +126,8 @@ def main() -> None:
         progress=not args.no_progress,
     )
     print(f"[dagger collect] {report.summary()} ({time.perf_counter() - t:.0f} s)")
+    if args.collect_only:
+        return
     run = work / "train_dagger_r1"
     if (run / "train_summary.json").exists():
         summary = json.loads((run / "train_summary.json").read_text())
