@@ -356,7 +356,7 @@ def train(
     try:
         dm.setup("fit")
     except ValueError as exc:
-        if init is None:
+        if init is None or not str(exc).startswith("normalizers:"):
             raise
         raise ConfigError(f"--init-from {init.path}: {exc}") from None
     meta = run_meta(dm, cfg, config_name, training, paths)
