@@ -1,25 +1,26 @@
-"""One DAgger round on top of a `bench_end_to_end.py` run: the run's policy drives, the scripted
-expert labels, the policy is fine-tuned on the demonstrations plus the labelled episodes, and
-the result is evaluated like the end-to-end bench. Run by hand, not in CI.
+"""A DAgger round on top of a `bench_end_to_end.py` run: the latest policy drives, the scripted
+expert labels, the policy is fine-tuned on the demonstrations plus every round's labelled
+episodes, and the result is evaluated like the end-to-end bench. Run by hand, not in CI.
 
 Run: ``PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python bench/bench_dagger.py --workdir W
 --dagger-episodes 150 --steps 5000 [--beta 0] [--lr 5e-4] [the end-to-end run's --set,
---expert-set, --privileged-extra, --batch-size, --train-devices] [--episodes 50 --runs 3]``
-where W is a finished ``bench_end_to_end.py --variants geohat --workdir W`` run.
+--expert-set, --privileged-extra, --batch-size, --train-devices] [--episodes 50 --runs 3]
+[--round N]`` where W is a finished ``bench_end_to_end.py --variants geohat --workdir W`` run.
 
-Steps (each resumable: rerunning with the same arguments reuses what is done):
-1. `collect` with the driver W/train_geohat/checkpoints/last.ckpt (`--dagger-policy`):
-   --dagger-episodes episodes from seed --seed-start (5,000,000: disjoint from the
-   demonstrations' 0.. and the evaluation's 10,000,000..) into W/dagger_r1.zarr, every episode
-   kept, the expert's action recorded at every state.
-2. `train --init-from` that checkpoint on W's demonstrations plus W/dagger_r1.zarr for --steps
-   steps (a fresh warmup + cosine schedule peaking at --lr; DDP with --train-devices) into
-   W/train_dagger_r1.
+Round N (default 1; each step resumable: rerunning with the same arguments reuses what is done):
+1. `collect` with the driver (`--dagger-policy`) W/train_geohat/checkpoints/last.ckpt for round
+   1, W/train_dagger_r{N-1}/checkpoints/last.ckpt after: --dagger-episodes episodes from seed
+   --seed-start (default 5,000,000 + (N - 1) x 100,000: disjoint from the demonstrations' 0..
+   and the evaluation's 10,000,000..) into W/dagger_rN.zarr, every episode kept, the expert's
+   action recorded at every state.
+2. `train --init-from` that checkpoint on W's demonstrations plus W/dagger_r1..rN.zarr for
+   --steps steps (a fresh warmup + cosine schedule peaking at --lr; DDP with --train-devices)
+   into W/train_dagger_rN.
 3. `evaluate` it on --runs x --episodes unseen seeds (from 10,000,000, the end-to-end bench's).
 
-Prints the DAgger episodes' policy success (the round-1 policy on the DAgger seeds), the
-fine-tuning's steps and minutes, the training minutes of both rounds together (the issue's
-30-minute budget), and the success rate (mean +- std over runs).
+Prints the driver's success on the DAgger seeds, the fine-tuning's steps, the training
+minutes of every round so far and their sum (the issue's 30-minute budget), and the success
+rate (mean +- std over runs).
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ def main() -> None:
     p.add_argument("--task", default="builtin_pick_cube")
     p.add_argument("--dagger-episodes", type=int, default=150)
     p.add_argument("--beta", type=float, default=0.0, help="Share of expert-driven episodes.")
-    p.add_argument("--seed-start", type=int, default=5_000_000)
+    p.add_argument("--round", type=int, default=1, help="DAgger round N >= 1.")
+    p.add_argument("--seed-start", type=int, default=None)
     p.add_argument("--steps", type=int, default=5000, help="Fine-tuning steps.")
     p.add_argument("--minutes", type=float, default=12.0, help="Fine-tuning time cap / 1.2.")
     p.add_argument("--lr", type=float, default=5e-4, help="Peak learning rate of the fine-tuning.")
@@ -111,35 +113,40 @@ def main() -> None:
     from geohat_data.training import evaluate
     from geohat_data.training.checkpoint import read_checkpoint
 
-    work = args.workdir
-    init = work / "train_geohat" / "checkpoints" / "last.ckpt"
-    demos = work / f"{args.task}.zarr"
-    dagger = work / "dagger_r1.zarr"
+    work, n = args.workdir, args.round
+    if n < 1:
+        raise SystemExit("--round must be >= 1")
+    runs = [work / "train_geohat"] + [work / f"train_dagger_r{k}" for k in range(1, n + 1)]
+    init = runs[-2] / "checkpoints" / "last.ckpt"
+    if not init.is_file():
+        raise SystemExit(f"{init}: round {n} needs the previous round's checkpoint")
+    stores = [work / f"{args.task}.zarr"] + [work / f"dagger_r{k}.zarr" for k in range(1, n + 1)]
+    seed_start = 5_000_000 + (n - 1) * 100_000 if args.seed_start is None else args.seed_start
     spec, eval_task = _spec(args, parse_driver(str(init), args.beta))
     t = time.perf_counter()
     report = collect(
         spec,
-        dagger,
+        stores[-1],
         episodes=args.dagger_episodes,
         workers=args.workers,
-        seed_start=args.seed_start,
+        seed_start=seed_start,
         progress=not args.no_progress,
     )
     print(f"[dagger collect] {report.summary()} ({time.perf_counter() - t:.0f} s)")
     if args.collect_only:
         return
-    run = work / "train_dagger_r1"
+    run = runs[-1]
     if (run / "train_summary.json").exists():
         summary = json.loads((run / "train_summary.json").read_text())
     else:
-        summary = _fine_tune(args, [demos, dagger], init, run)
-    round1_min = (read_checkpoint(init).train_elapsed_s or 0.0) / 60
+        summary = _fine_tune(args, stores, init, run)
     ckpt = run / "checkpoints" / "last.ckpt"
-    round2_min = (read_checkpoint(ckpt).train_elapsed_s or 0.0) / 60
+    minutes = [(read_checkpoint(r / "checkpoints" / "last.ckpt").train_elapsed_s or 0.0) / 60
+               for r in runs]  # fmt: skip
     print(
-        f"[fine-tune] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s, "
-        f"val action MSE {summary['val_action_mse']}; training {round1_min:.1f} + "
-        f"{round2_min:.1f} = {round1_min + round2_min:.1f} min"
+        f"[fine-tune r{n}] {summary['global_step']} steps, {summary['samples_per_s']:.1f} "
+        f"samples/s, val action MSE {summary['val_action_mse']}; training "
+        f"{' + '.join(f'{m:.1f}' for m in minutes)} = {sum(minutes):.1f} min"
     )
     ev = evaluate(
         ckpt,
@@ -148,19 +155,20 @@ def main() -> None:
         runs=args.runs,
         workers=args.workers,
         progress=not args.no_progress,
-        json_out=work / "eval_dagger_r1.json",
+        json_out=work / f"eval_dagger_r{n}.json",
     )
-    print(f"[dagger r1] {ev.summary()}")
+    print(f"[dagger r{n}] {ev.summary()}")
     results = {
+        "round": n,
         "dagger_episodes": args.dagger_episodes,
         "beta": args.beta,
         "driven": report.driven,
         "driven_successes": report.driven_successes,
         "fine_tune": summary,
-        "train_minutes": [round1_min, round2_min],
+        "train_minutes": minutes,
         "eval": {"mean": ev.mean, "std": ev.std, "per_run": ev.per_run},
     }
-    (work / "results_dagger_r1.json").write_text(json.dumps(results, indent=2, default=str))
+    (work / f"results_dagger_r{n}.json").write_text(json.dumps(results, indent=2, default=str))
 
 
 if __name__ == "__main__":
