@@ -555,7 +555,8 @@ class CollectSession:
         if spec.driver is not None:
             from geohat_data.sim.driver import PolicyDriver
 
-            self.driver = PolicyDriver(spec.driver, spec, num_envs_of(self.env))
+            device = str(self.env.unwrapped.device)
+            self.driver = PolicyDriver(spec.driver, spec, num_envs_of(self.env), device=device)
         self.control_hz = getattr(self.env.unwrapped, "control_freq", None)
 
     def ready(self) -> dict[str, Any]:

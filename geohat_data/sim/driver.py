@@ -6,8 +6,8 @@ policy needs in the states its own mistakes lead to, which no expert demonstrati
 Per episode the expert itself drives with probability `beta` (drawn from the episode's seed),
 so beta = 1 is a plain expert collection and beta = 0 pure DAgger.
 
-`PolicyDriver` holds the policy (a checkpoint from `geohat-data train`, run on the CPU with its
-EMA weights) and acts with the same receding horizon and per-episode diffusion-noise seeds as
+`PolicyDriver` holds the policy (a checkpoint from `geohat-data train`, with its EMA weights,
+on the sim's device) and acts with the same receding horizon and per-episode diffusion-noise seeds as
 `geohat-data evaluate`; the collector decides, per env, whose action is executed.
 """
 
@@ -53,13 +53,15 @@ class PolicyDriver:
     """A checkpoint's policy acting in a collection's (batched) env: `start(env_ids, seeds)`
     at each reset, `act(obs, active)` -> (num_envs, A) raw actions, receding horizon."""
 
-    def __init__(self, driver: Mapping[str, Any], spec: Any, num_envs: int) -> None:
+    def __init__(
+        self, driver: Mapping[str, Any], spec: Any, num_envs: int, device: str = "cpu"
+    ) -> None:
         import torch
 
         from geohat_data.training.checkpoint import load_policy
 
         self.beta = float(driver.get("beta", 0.0))
-        self.policy = load_policy(driver["checkpoint"], device="cpu", use_ema=True)
+        self.policy = load_policy(driver["checkpoint"], device=device, use_ema=True)
         names = list(spec.cameras.values())
         missing = [c for c in self.policy.camera_names if c not in names]
         if missing:
@@ -79,7 +81,7 @@ class PolicyDriver:
             )
         self.policy.set_converter(converter)
         self.policy.reset(num_envs=num_envs)
-        self.generator = torch.Generator(device="cpu")
+        self.generator = torch.Generator(device=self.policy.device)
 
     def describe(self) -> dict[str, Any]:
         return {"checkpoint": str(self.policy.checkpoint_path), "beta": self.beta,
