@@ -322,7 +322,9 @@ class GeoHATDataset(Dataset):
         self.base_dims = self.embodiment.base_dims
 
         self._build_index(stores)
-        self._arrays, self._cache_files = store_cache.load_arrays(
+        # PointMaps may be held as their int16 codes (half the memory), turned into values per
+        # batch in `_gather_into`.
+        self._arrays, self._cache_files, self._code_scales = store_cache.load_arrays(
             stores,
             self._runs,
             self._array_keys(),
@@ -543,7 +545,14 @@ class GeoHATDataset(Dataset):
         flat = torch.from_numpy(src).reshape(-1)
         view = flat.as_strided((n_starts, *inner), (1, *strides))
         first = torch.from_numpy(rows * frame + self._start_offset(key, top, left))
-        torch.index_select(view, 0, first, out=out.view(len(rows), *inner))
+        scale = self._code_scales.get(key)
+        if scale is None:
+            torch.index_select(view, 0, first, out=out.view(len(rows), *inner))
+            return
+        codes = torch.index_select(view, 0, first)
+        # numpy's float32 division, the decoder's own, so values match a float32-held array
+        # bit for bit (torch divides by a scalar through its reciprocal).
+        np.divide(codes.numpy(), scale, out=out.view(len(rows), *inner).numpy())
 
     def _gather(
         self, key: str, rows: np.ndarray, top: np.ndarray, left: np.ndarray, out: torch.Tensor

@@ -150,6 +150,40 @@ def test_layout_and_windows_equal_raw(ds_all: GeoHATDataset, raw_a: dict) -> Non
         )
 
 
+@pytest.mark.parametrize("cache", ["ram", "mmap"])
+def test_pointmaps_are_held_as_their_int16_codes(
+    stores: dict, raw_a: dict, tmp_path: Path, cache: str
+) -> None:
+    """The fixed-scale layout's PointMaps are held as int16 codes (half the bytes of float32),
+    and a batch turns them into exactly the values zarr decodes."""
+    from geohat_data.store.cache import code_scales
+    from geohat_data.store.chunks import ChunkDecoder
+    from geohat_data.training.datamodule import dataset_bytes
+
+    ds = GeoHATDataset(stores["a"], split="all", horizon=H, cache=cache, cache_dir=tmp_path)
+    held = ds._arrays["head/pointmap"]
+    assert held.dtype == np.int16 and ds._code_scales["head/pointmap"] == np.float32(5000)
+    assert ds._arrays["head/rgb"].dtype == np.uint8 and "head/rgb" not in ds._code_scales
+    np.testing.assert_array_equal(held / np.float32(5000), raw_a["head/pointmap"])
+    b = ds.get_batch(np.arange(len(ds)))
+    assert b["pointmap"]["head"].dtype == torch.float32
+    g = raw_a["starts"][b["episode"].numpy()] + b["step"].numpy()
+    np.testing.assert_array_equal(b["pointmap"]["wrist"].numpy(),
+                                  raw_a["wrist/pointmap"][g, 1:127, 1:127])  # fmt: skip
+    if cache == "mmap":
+        assert sorted(f.name for f in tmp_path.rglob("*pointmap.codes.npy")) == [
+            "head__pointmap.codes.npy", "wrist__pointmap.codes.npy"]  # fmt: skip
+    # What choose_cache budgets: 2 cameras x (3 + 2 x 3 + 1) bytes per pixel, plus the lowdim.
+    store = open_store(stores["a"])
+    lowdim = store.num_steps * 4 * (store.arrays["state"].shape[1] + store.arrays["action"].shape[1])
+    assert dataset_bytes([stores["a"]]) == store.num_steps * 2 * 128 * 128 * 10 + lowdim
+    # An exact array has no codes to hold.
+    dec = ChunkDecoder.for_array(store.arrays["head/rgb"])
+    assert dec.code_scale is None and not code_scales([store], ["head/rgb", "state"])
+    with pytest.raises(ValueError, match="no codes"):
+        dec.decode_into(0, 1, np.empty((1, 128, 128, 3), np.uint8), codes=True)
+
+
 def test_padding_semantics_in_raw_space(
     ds_all: GeoHATDataset, raw_a: dict, emb: Embodiment
 ) -> None:

@@ -2,6 +2,10 @@
 stores written once into .npy files under a cache folder and memory-mapped (every DataLoader
 worker and every later run shares the same pages).
 
+PointMaps of a fixed-scale (int16) layout are held as their integer codes, half the bytes of
+float32, and turned into values per batch (`code_scales`; values = codes / scale, the same
+float32 division the decoder makes, so a batch is bit-identical either way).
+
 Both decode the stores' chunks on a thread pool straight into the final arrays
 (`chunks.ChunkDecoder`: file reads, blosc and numpy release the GIL), RGB already channel-first
 (as it is stored), so a batch of crops is (B, 3, C, C); arrays whose codecs the decoder does not
@@ -61,6 +65,32 @@ def held_order(key: str) -> tuple[int, ...] | None:
     return (0, 3, 1, 2) if key.endswith("/rgb") else None
 
 
+def code_scales(stores: Sequence[DatasetStore], keys: Sequence[str]) -> dict[str, np.float32]:
+    """{key: scale} of the PointMap arrays held as integer codes: those whose decoder ends in
+    an exact fixed-scale step with the same scale in every store."""
+    out: dict[str, np.float32] = {}
+    for key in keys:
+        if not key.endswith("/pointmap"):
+            continue
+        scales = set()
+        for store in stores:
+            dec = ChunkDecoder.for_array(store.arrays[key])
+            scales.add(None if dec is None else dec.code_scale)
+        if len(scales) == 1 and None not in scales:
+            out[key] = scales.pop()
+    return out
+
+
+def held_dtype(store: DatasetStore, key: str, codes: bool) -> np.dtype:
+    """The dtype an array is held in: its own, or its codes' (`codes`, see `code_scales`)."""
+    arr = store.arrays[key]
+    if codes:
+        dec = ChunkDecoder.for_array(arr)
+        assert dec is not None and dec.code_scale is not None, key
+        return dec.code_dtype
+    return np.dtype(arr.dtype)
+
+
 def load_threads() -> int:
     try:
         n = len(os.sched_getaffinity(0))
@@ -74,9 +104,9 @@ def _block_steps(bytes_per_step: int, chunk_steps: int) -> int:
     return max(chunk_steps, steps // chunk_steps * chunk_steps)
 
 
-def _step_bytes(store: DatasetStore, key: str) -> int:
+def _step_bytes(store: DatasetStore, key: str, itemsize: int | None = None) -> int:
     arr = store.arrays[key]
-    return int(np.prod(arr.shape[1:])) * arr.dtype.itemsize
+    return int(np.prod(arr.shape[1:])) * (arr.dtype.itemsize if itemsize is None else itemsize)
 
 
 def _zarr_read(store: DatasetStore, key: str, a: int, b: int, out: np.ndarray) -> None:
@@ -109,10 +139,16 @@ def _naming_episodes(store: DatasetStore, fn: Callable[[], None]) -> Callable[[]
 
 
 def _tasks(job: Job) -> list[tuple[Callable[[], None], int]]:
-    """(decode call, bytes) per chunk of a job (one zarr read where there is no decoder)."""
+    """(decode call, bytes) per chunk of a job (one zarr read where there is no decoder). An
+    integer `out` for a fixed-scale array receives its codes (`code_scales`)."""
     store, key, a, b, out = job
-    step = _step_bytes(store, key)
+    step = _step_bytes(store, key, out.dtype.itemsize)
     dec = ChunkDecoder.for_array(store.arrays[key])
+    codes = (
+        dec is not None
+        and dec.code_scale is not None
+        and out.dtype == dec.code_dtype != np.dtype(store.arrays[key].dtype)
+    )
     if dec is None:
         read = _naming_episodes(store, lambda: _zarr_read(store, key, a, b, out))
         return [(read, (b - a) * step)]
@@ -123,7 +159,7 @@ def _tasks(job: Job) -> list[tuple[Callable[[], None], int]]:
         hi = min(b, (lo // c + 1) * c)
         dst = out[lo - a : hi - a]
         fn = _naming_episodes(
-            store, lambda lo=lo, hi=hi, dst=dst: dec.decode_into(lo, hi, dst, order)
+            store, lambda lo=lo, hi=hi, dst=dst: dec.decode_into(lo, hi, dst, order, codes)
         )
         tasks.append((fn, (hi - lo) * step))
         lo = hi
@@ -177,10 +213,13 @@ def empty_huge(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
     return np.frombuffer(m, dtype=dtype).reshape(shape)
 
 
-def _alloc_runs(stores: Sequence[DatasetStore], runs: Sequence[Run], key: str) -> np.ndarray:
+def _alloc_runs(
+    stores: Sequence[DatasetStore], runs: Sequence[Run], key: str, codes: bool = False
+) -> np.ndarray:
     proto = stores[0].arrays[key]
     num_rows = sum(b - a for _, a, b in runs)
-    return empty_huge(held_layout(key, (num_rows, *proto.shape[1:])), proto.dtype)
+    shape = held_layout(key, (num_rows, *proto.shape[1:]))
+    return empty_huge(shape, held_dtype(stores[0], key, codes))
 
 
 def _run_jobs(
@@ -194,10 +233,11 @@ def _run_jobs(
 
 
 def read_runs(
-    stores: Sequence[DatasetStore], runs: Sequence[Run], key: str, bar: Any
+    stores: Sequence[DatasetStore], runs: Sequence[Run], key: str, bar: Any, codes: bool = False
 ) -> np.ndarray:
-    """The rows of `runs` (in order) of data/<key> as one array in RAM."""
-    out = _alloc_runs(stores, runs, key)
+    """The rows of `runs` (in order) of data/<key> as one array in RAM (its codes with
+    `codes`)."""
+    out = _alloc_runs(stores, runs, key, codes)
     load_rows(_run_jobs(stores, runs, key, out), bar)
     return out
 
@@ -230,29 +270,34 @@ def store_fingerprint(store: DatasetStore) -> str:
     return h.hexdigest()[:16]
 
 
-def cache_path(cache_dir: Path, store: DatasetStore, key: str) -> Path:
-    """The .npy file of data/<key> of `store`: in a folder named after the store and its commit
-    state (`store_fingerprint`), so a store that grows or is rewritten gets new files."""
+def cache_path(cache_dir: Path, store: DatasetStore, key: str, codes: bool = False) -> Path:
+    """The .npy file of data/<key> of `store` (of its codes: .codes.npy): in a folder named
+    after the store and its commit state (`store_fingerprint`), so a store that grows or is
+    rewritten gets new files."""
     digest = store_fingerprint(store)
-    return cache_dir / f"{store.path.name}-{digest}" / (key.replace("/", "__") + ".npy")
+    name = key.replace("/", "__") + (".codes" if codes else "") + ".npy"
+    return cache_dir / f"{store.path.name}-{digest}" / name
 
 
 class CacheSpaceError(StoreError):
     """The disk cache would not fit in the free space of its folder."""
 
 
-def ensure_cached(cache_dir: Path, store: DatasetStore, key: str, bar: Any = None) -> str:
-    """The cache file of data/<key>, written first when missing (CacheSpaceError, before
-    writing anything, when it would not fit: a memory-mapped write to a full disk kills the
-    process with SIGBUS instead of raising)."""
-    path = cache_path(cache_dir, store, key)
+def ensure_cached(
+    cache_dir: Path, store: DatasetStore, key: str, bar: Any = None, codes: bool = False
+) -> str:
+    """The cache file of data/<key> (of its codes with `codes`), written first when missing
+    (CacheSpaceError, before writing anything, when it would not fit: a memory-mapped write to
+    a full disk kills the process with SIGBUS instead of raising)."""
+    path = cache_path(cache_dir, store, key, codes)
     if path.is_file():
         return str(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arr = store.arrays[key]
     n = store.num_steps
     shape = held_layout(key, (n, *arr.shape[1:]))
-    need = int(np.prod(shape)) * np.dtype(arr.dtype).itemsize
+    dtype = held_dtype(store, key, codes)
+    need = int(np.prod(shape)) * dtype.itemsize
     free = shutil.disk_usage(path.parent).free
     if need > free:
         raise CacheSpaceError(
@@ -263,7 +308,7 @@ def ensure_cached(cache_dir: Path, store: DatasetStore, key: str, bar: Any = Non
     # Written under a private name and renamed into place: readers never see a partial file,
     # and concurrent builders just overwrite each other with identical content.
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=arr.dtype, shape=shape)
+    mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=shape)
     try:
         load_rows([(store, key, 0, n, mm)], bar)
         mm.flush()
@@ -299,14 +344,16 @@ def load_arrays(
     mode: str,
     cache_dir: Path,
     progress: bool | None,
-) -> tuple[dict[str, Any], dict[str, list[str]]]:
-    """(arrays by key, cache files by key) of `runs`: read into RAM (mode "ram"; no files), or
-    cached whole-store files mapped (mode "mmap"; runs are whole stores)."""
+) -> tuple[dict[str, Any], dict[str, list[str]], dict[str, np.float32]]:
+    """(arrays by key, cache files by key, `code_scales`) of `runs`: read into RAM (mode
+    "ram"; no files), or cached whole-store files mapped (mode "mmap"; runs are whole
+    stores). The arrays of the keys in the scales hold integer codes (values = codes / scale)."""
     from tqdm.auto import tqdm
 
     first = stores[0]
+    scales = code_scales(stores, keys)
     total = sum(
-        (b - a) * int(np.prod(first.arrays[k].shape[1:])) * first.arrays[k].dtype.itemsize
+        (b - a) * _step_bytes(first, k, held_dtype(first, k, k in scales).itemsize)
         for k in keys
         for _, a, b in runs
     )
@@ -322,12 +369,13 @@ def load_arrays(
     try:
         if mode == "mmap":
             files = {
-                k: [ensure_cached(cache_dir, stores[s], k, bar) for s, _, _ in runs] for k in keys
+                k: [ensure_cached(cache_dir, stores[s], k, bar, k in scales) for s, _, _ in runs]
+                for k in keys
             }
-            return map_cached(files), files
-        arrays = {k: _alloc_runs(stores, runs, k) for k in keys}
+            return map_cached(files), files, scales
+        arrays = {k: _alloc_runs(stores, runs, k, k in scales) for k in keys}
         # every array's chunks on one pool, so the threads stay busy across arrays
         load_rows([job for k in keys for job in _run_jobs(stores, runs, k, arrays[k])], bar)
-        return arrays, {}
+        return arrays, {}, scales
     finally:
         bar.close()

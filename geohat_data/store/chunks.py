@@ -343,11 +343,32 @@ class ChunkDecoder:
         except FileNotFoundError:
             return None
 
+    @property
+    def code_scale(self) -> np.float32 | None:
+        """The float32 scale of a quantized array whose values are `codes / scale` exactly
+        (its last decoding step a fast fixed-scale filter, `_fast_fixed_scale`), else None."""
+        if self.filters and self.filters[0][0] == "scale" and self.filters[0][2] is not None:
+            return self.filters[0][2]
+        return None
+
+    @property
+    def code_dtype(self) -> np.dtype:
+        """The integer dtype of the codes (valid where `code_scale` is not None)."""
+        return np.dtype(self.filters[0][1].astype)
+
     def decode_into(
-        self, lo: int, hi: int, dst: np.ndarray, held: tuple[int, ...] | None = None
+        self,
+        lo: int,
+        hi: int,
+        dst: np.ndarray,
+        held: tuple[int, ...] | None = None,
+        codes: bool = False,
     ) -> None:
         """Array rows [lo, hi), all inside one chunk, into `dst` (hi - lo rows with the step
-        axes ordered as `held`, logical axes; None = logical order)."""
+        axes ordered as `held`, logical axes; None = logical order). `codes`: the integer codes
+        of a quantized array instead (`code_scale`; values = codes / code_scale)."""
+        if codes and self.code_scale is None:
+            raise ValueError(f"{self.array.path}: not a fixed-scale array, it has no codes")
         c = self.chunk_steps
         k = lo // c
         r0, r1 = lo - k * c, hi - k * c
@@ -364,7 +385,7 @@ class ChunkDecoder:
                 raise self._corrupt(k, CHECKSUM_MISMATCH)
             data = body
         try:
-            self._decode(data, r0, r1, dst, held)
+            self._decode(data, r0, r1, dst, held, codes)
         except Exception as exc:  # a codec fails in its own way per kind of damage
             raise self._corrupt(k, failure_reason(exc)) from exc
 
@@ -375,14 +396,22 @@ class ChunkDecoder:
         return CorruptChunkError(self._root, bad)
 
     def _decode(
-        self, data: Any, r0: int, r1: int, dst: np.ndarray, held: tuple[int, ...] | None
+        self,
+        data: Any,
+        r0: int,
+        r1: int,
+        dst: np.ndarray,
+        held: tuple[int, ...] | None,
+        codes: bool = False,
     ) -> None:
-        """Rows [r0, r1) of the chunk whose stored bytes (checksum removed) are `data`."""
+        """Rows [r0, r1) of the chunk whose stored bytes (checksum removed) are `data` (their
+        codes, before the last fixed-scale step, with `codes`)."""
         c = self.chunk_steps
         perm = self._permutation(held)
         last_dtype = np.dtype(self.filters[0][1].dtype) if self.filters else self.stage_dtype
         direct = (
-            r0 == 0
+            not codes
+            and r0 == 0
             and r1 == c
             and perm == tuple(range(len(perm)))
             and dst.flags.c_contiguous
@@ -409,6 +438,9 @@ class ChunkDecoder:
                 final if (last and final is not None) else _scratch_array(i + 1, out_dtype, n_stage)
             )
             enc = x.view(codec.astype)
+            if last and codes:
+                np.copyto(dst, enc.reshape(self.stored_shape).transpose(perm)[r0:r1])
+                return
             if last and final is None and fast is not None:
                 # the scaling writes the destination itself, in its axis order
                 enc = enc.reshape(self.stored_shape).transpose(perm)[r0:r1]

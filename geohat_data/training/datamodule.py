@@ -68,15 +68,20 @@ class RankBatchSampler(Sampler):
 
 
 def dataset_bytes(paths: Sequence[str | Path], cameras: Sequence[str] | None = None) -> int:
-    """Bytes the committed rows of these stores take in memory (every array GeoHATDataset loads)."""
+    """Bytes the committed rows of these stores take in memory (every array GeoHATDataset loads,
+    PointMaps as their codes where it holds those: `store.cache.code_scales`)."""
+    from geohat_data.store.cache import code_scales, held_dtype
+
+    stores = [open_store(p) for p in paths]
     total = 0
-    for p in paths:
-        store = open_store(p)
+    for store in stores:
         cams = list(cameras) if cameras is not None else store.cameras
         keys = [f"{c}/{a}" for c in cams for a in ("rgb", "pointmap", "pointmap_valid")]
+        coded = code_scales(stores, keys)
         for key in [*keys, "state", "action"]:
             arr = store.arrays[key]
-            total += store.num_steps * int(np.prod(arr.shape[1:])) * arr.dtype.itemsize
+            itemsize = held_dtype(store, key, key in coded).itemsize
+            total += store.num_steps * int(np.prod(arr.shape[1:])) * itemsize
     return total
 
 
