@@ -242,7 +242,8 @@ class GeoHATDataset(Dataset):
             `GeoHATDataset(store, split="val", horizon=8)`.
         progress: show a tqdm bar while loading (None: only when loading takes over 2 s).
         normalizers: normalize with these statistics (a checkpoint's, `normalizers_dict()`
-            form, to fine-tune it on other data) instead of the stores' pooled min / max.
+            form, to fine-tune it on other data) instead of the stores' pooled min / max;
+            normalized actions are then clipped to [-1, 1], the range the sampler produces.
     """
 
     def __init__(
@@ -313,6 +314,8 @@ class GeoHATDataset(Dataset):
         self.action_normalizer = Normalizer(
             pooled["action"]["min"], pooled["action"]["max"], self.embodiment.action_names
         )
+        # Given statistics (fine-tuning) may not cover this data's actions: see _finish_lowdim.
+        self.clip_actions = normalizers is not None
         if normalizers is not None:
             self._use_normalizers(normalizers)
         self.action_normalization = ActionNormalizer(
@@ -442,6 +445,11 @@ class GeoHATDataset(Dataset):
             else self.aux_normalizer.normalize(state[:, self._aux_columns])
         )
         self._action_n = self.action_normalizer.normalize(np.asarray(self._arrays["action"]))
+        if self.clip_actions:
+            # The sampler clips its actions to [-1, 1]: a target beyond the given statistics'
+            # range (a DAgger label in a state the demonstrations never reach, e.g. reversing
+            # the base) is unreachable, and unclipped it costs a loss of several units.
+            np.clip(self._action_n, -1.0, 1.0, out=self._action_n)
         self._hold = self.embodiment.hold_mask
         # Padding is defined in raw space (0 = no motion for deltas/velocities, hold the last
         # value for absolute dims); the zero's normalized image is what a padded delta becomes.

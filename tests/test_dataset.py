@@ -184,6 +184,32 @@ def test_pointmaps_are_held_as_their_int16_codes(
         dec.decode_into(0, 1, np.empty((1, 128, 128, 3), np.uint8), codes=True)
 
 
+def test_given_normalizers_replace_the_stores_and_clip_the_action_targets(
+    stores: dict, raw_a: dict
+) -> None:
+    """Fine-tuning normalizes new data with the checkpoint's statistics: a store's own are
+    replaced, its actions beyond their range clipped to [-1, 1] (the sampler's range), and
+    statistics of another embodiment are refused by name."""
+    narrow = GeoHATDataset(stores["b"], split="all", horizon=H).normalizers_dict()
+    own = GeoHATDataset(stores["a"], split="all", horizon=H)
+    ds = GeoHATDataset(stores["a"], split="all", horizon=H, normalizers=narrow)
+    assert ds.normalizers_dict() == narrow != own.normalizers_dict()
+    want = np.clip(ds.action_normalizer.normalize(raw_a["action"]), -1.0, 1.0)
+    assert np.abs(ds.action_normalizer.normalize(raw_a["action"])).max() > 1.0  # b is narrower
+    b = ds.get_batch(np.arange(len(ds)))
+    first = ~b["is_pad"][:, 0].numpy()
+    rows = raw_a["starts"][b["episode"].numpy()] + b["step"].numpy()
+    np.testing.assert_allclose(b["action_arm"][first, 0].numpy(),
+                               want[rows[first]][:, ds.arm_dims], atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        b["state"].numpy(), ds.state_normalizer.normalize(raw_a["state"][rows]), atol=1e-6
+    )
+    assert np.abs(own.get_batch(np.arange(len(own)))["action_arm"].numpy()).max() <= 1.0 + 1e-6
+    tiny = GeoHATDataset(stores["tiny"], split="all", horizon=H).normalizers_dict()
+    with pytest.raises(ValueError, match="normalizers: the given state dims"):
+        GeoHATDataset(stores["a"], split="all", horizon=H, normalizers=tiny)
+
+
 def test_padding_semantics_in_raw_space(
     ds_all: GeoHATDataset, raw_a: dict, emb: Embodiment
 ) -> None:
