@@ -7,8 +7,8 @@ Per episode the expert itself drives with probability `beta` (drawn from the epi
 so beta = 1 is a plain expert collection and beta = 0 pure DAgger.
 
 `PolicyDriver` holds the policy (a checkpoint from `geohat-data train`, with its EMA weights,
-on the sim's device) and acts with the same receding horizon and per-episode diffusion-noise seeds as
-`geohat-data evaluate`; the collector decides, per env, whose action is executed.
+on the sim's device) and acts with the receding horizon and per-episode diffusion-noise seeds
+of `geohat-data evaluate`; the collector decides, per env, whose action is executed.
 """
 
 from __future__ import annotations
