@@ -25,7 +25,11 @@ from geohat_data.sim.envs import BUILTIN_ENV_IDS  # noqa: E402
 from geohat_data.sim.envs.drawer import DRAWER_TRAVEL  # noqa: E402
 from geohat_data.sim.experts import make_expert  # noqa: E402
 from geohat_data.sim.experts.base import Expert  # noqa: E402
-from geohat_data.sim.experts.scripted import FetchArmKinematics, ScriptedExpert  # noqa: E402
+from geohat_data.sim.experts.scripted import (  # noqa: E402
+    PHASE_RULES,
+    FetchArmKinematics,
+    ScriptedExpert,
+)
 
 TASKS = ("pick", "place", "open", "close")
 EXTRA_SHAPES = {
@@ -392,3 +396,36 @@ def test_base_grasp_yaw_closes_along_the_base_axis_whatever_the_cubes_yaw(envs: 
     assert "grasp_yaw" not in ScriptedExpert().describe()  # old stores still resume
     with pytest.raises(ValueError, match="grasp_yaw"):
         ScriptedExpert(grasp_yaw="diagonal")
+
+
+def test_state_phases_continue_a_reach_the_expert_did_not_make(envs: Any) -> None:
+    """phases=state, the DAgger labeller: where another controller brought the gripper over the
+    cube with the base off the expert's own standoff (here a standoff-noise expert), a fresh
+    sequence expert labels "arm back to the ready pose at full speed" (its approach has not
+    ended), the state expert goes on down to the cube; driving itself it still picks."""
+    env = envs("pick")
+    kw = {"base_controller": "polar", "grasp_yaw": "base"}
+    for seed in range(200, 210):
+        other = ScriptedExpert(standoff_noise=(0.08, 0.08, 0.15), **kw)
+        obs, _ = env.reset(seed=seed)
+        other.reset(env, obs, np.array([0]))
+        while other._plans[0].phase != "descend":
+            obs, *_ = env.step(np.clip(other.act(env, obs)[0], -1, 1))
+        labels = {}
+        for phases in PHASE_RULES:
+            expert = ScriptedExpert(phases=phases, **kw)
+            expert.reset(env, obs, np.array([0]))
+            labels[phases] = (expert.act(env, obs)[0], expert._plans[0].phase)
+        if labels["sequence"][1] == "approach":  # this seed's base stopped off the standoff
+            break
+    else:
+        raise AssertionError("no seed left the base off the sequence expert's standoff")
+    (seq_action, _), (state_action, state_phase) = labels["sequence"], labels["state"]
+    assert np.abs(seq_action[:7]).max() > 0.99 and seq_action[7] > 0  # to ready, open
+    assert state_phase == "descend" and np.abs(state_action[:7]).max() < 0.6
+    for seed in (0, 1):
+        _pick_to_success(env, ScriptedExpert(phases="state", **kw), seed, _cube_xy_in_base)
+    assert ScriptedExpert(phases="state").describe()["phases"] == "state"
+    assert "phases" not in ScriptedExpert().describe()  # old stores still resume
+    with pytest.raises(ValueError, match="phases"):
+        ScriptedExpert(phases="clock")

@@ -47,6 +47,13 @@ LOST_HANDLE_DIST = 0.04  # gripper this far from the bar centre: the handle slip
 PULL_SPEED = 0.015  # m per control step while pulling / pushing the drawer
 BASE_CONTROLLERS = ("heading", "polar")
 GRASP_YAWS = ("cube_face", "base")
+PHASE_RULES = ("sequence", "state")
+# phases "state" (pick): the gripper counts as over the cube within this horizontal distance,
+# the base as close enough to reach from within this distance / yaw of its standoff, and the
+# fingers as open above this summed finger opening (m; fully open ~0.10).
+STATE_NEAR_M = 0.02
+STATE_REACH_M, STATE_REACH_YAW = 0.15, 0.3
+STATE_FINGERS_OPEN_M = 0.06
 # Polar base controller gains (1/s): v = K_RHO rho cos(alpha), w = K_ALPHA alpha + K_BETA beta.
 POLAR_K_RHO = 1.5
 POLAR_K_ALPHA = 5.0
@@ -256,6 +263,7 @@ class ScriptedExpert:
         standoff_noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
         base_controller: str = "heading",
         grasp_yaw: str = "cube_face",
+        phases: str = "sequence",
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
@@ -275,6 +283,15 @@ class ScriptedExpert:
         # whatever the cube's yaw (on an edge or corner, turning the cube as they close): a
         # grasp that needs the cube's position only.
         self.grasp_yaw = grasp_yaw
+        if phases not in PHASE_RULES:
+            raise ValueError(f"phases must be one of {PHASE_RULES}, got {phases!r}")
+        # "sequence": the phase machine advances on its own conditions and timers (approach ends
+        # only at its own base standoff). "state" (pick; a labeller for states it did not reach
+        # itself, as DAgger asks): each step first moves a reaching phase to the one the state
+        # is in (grasped: lift; fingers open at grasp height over the cube: close; over the cube
+        # below the pregrasp height: descend; base within reach of the standoff: pregrasp), so
+        # a policy's own progress is continued instead of undone.
+        self.phases = phases
         self.task = task
         self.base_gain = base_gain
         self.yaw_gain = yaw_gain
@@ -309,6 +326,8 @@ class ScriptedExpert:
                 "arm": np.array([idx(n) for n in fetch.ARM_JOINTS]),
                 "body": np.array([idx(n) for n in fetch.BODY_JOINTS]),
             }
+        if self.phases == "state" and self.task != "pick":
+            raise ValueError(f"phases 'state' is written for pick only, not '{self.task}'")
         for i in np.asarray(env_ids).reshape(-1).tolist():
             self._plans[int(i)] = _Plan()
 
@@ -349,6 +368,7 @@ class ScriptedExpert:
                 else {"base_controller": self.base_controller}
             ),
             **({} if self.grasp_yaw == "cube_face" else {"grasp_yaw": self.grasp_yaw}),
+            **({} if self.phases == "sequence" else {"phases": self.phases}),
         }
 
     # ------------------------------------------------------------------ state
@@ -462,6 +482,8 @@ class ScriptedExpert:
         )
         look = cube
         above = cube + np.array([0.0, 0.0, PREGRASP_HEIGHT])
+        if self.phases == "state" and plan.phase in ("approach", "pregrasp", "descend"):
+            self._pick_phase_from_state(plan, s, standoff, rot)
         if plan.phase == "approach":
             d, dyaw = self._base_err(s, standoff)
             if d < 0.03 and dyaw < 0.05 and np.abs(s.arm_q - ready).max() < 0.2:
@@ -502,6 +524,35 @@ class ScriptedExpert:
         if plan.t >= 4 and not s.grasped and plan.retries < 2:
             return self._retry(plan, "pregrasp", s)
         return _Command(arm_joint=fetch.REST_QPOS[[5, 7, 8, 9, 10, 11, 12]], gripper=-1.0)
+
+    def _pick_phase_from_state(
+        self, plan: _Plan, s: _State, standoff: tuple[float, float, float], rot: np.ndarray
+    ) -> None:
+        """phases "state": move a reaching phase to the one the state is in (see __init__)."""
+        cube, g = s.obj[:3], s.gripper[:3]
+        near = float(np.linalg.norm(g[:2] - cube[:2])) < STATE_NEAR_M
+        dz = float(g[2] - cube[2])
+        fingers = float(s.qpos[fetch.R_FINGER] + s.qpos[fetch.L_FINGER])
+        d, dyaw = self._base_err(s, standoff)
+        if s.grasped:
+            phase = "lift"
+        elif near and dz < GRASP_DZ + 0.01 and fingers > STATE_FINGERS_OPEN_M:
+            phase = "close"
+        elif near and dz < PREGRASP_HEIGHT + 0.03:
+            phase = "descend"
+        elif d < STATE_REACH_M and dyaw < STATE_REACH_YAW:
+            phase = "pregrasp"
+        else:
+            phase = "approach"
+        if phase == plan.phase:
+            return
+        plan.goto(phase)
+        if phase == "lift":  # grasped its own way: lift from where the gripper is
+            plan.data["grasp_pos"] = g.copy()
+            plan.data["grasp_rot"] = quat_to_matrix(s.gripper[3:7])
+        elif phase in ("close", "descend"):
+            plan.data["grasp_pos"] = cube + np.array([0.0, 0.0, GRASP_DZ])
+            plan.data["grasp_rot"] = rot
 
     def _closing_yaw(self, s: _State) -> float:
         """Finger closing direction for the cube: one of its face normals (yaw + k * 90 deg),
@@ -756,4 +807,6 @@ def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
         kwargs["base_controller"] = str(spec["base_controller"])
     if "grasp_yaw" in spec:
         kwargs["grasp_yaw"] = str(spec["grasp_yaw"])
+    if "phases" in spec:
+        kwargs["phases"] = str(spec["phases"])
     return ScriptedExpert(task=spec.get("task"), **kwargs)
