@@ -233,11 +233,10 @@ def _run_jobs(
 
 
 def read_runs(
-    stores: Sequence[DatasetStore], runs: Sequence[Run], key: str, bar: Any, codes: bool = False
+    stores: Sequence[DatasetStore], runs: Sequence[Run], key: str, bar: Any
 ) -> np.ndarray:
-    """The rows of `runs` (in order) of data/<key> as one array in RAM (its codes with
-    `codes`)."""
-    out = _alloc_runs(stores, runs, key, codes)
+    """The rows of `runs` (in order) of data/<key> as one array in RAM."""
+    out = _alloc_runs(stores, runs, key)
     load_rows(_run_jobs(stores, runs, key, out), bar)
     return out
 
