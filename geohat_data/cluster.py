@@ -141,13 +141,19 @@ class _SessionActor:
         self.session.close()
 
 
+# A result still held in a removed node's object store is lost with it: the job ran, but the
+# driver never got (and so never committed) what it made, so it runs again like a dead actor's.
+_DEATHS = (
+    "RayActorError", "ActorDiedError", "ActorUnavailableError", "NodeDiedError",
+    "ObjectReconstructionFailedError", "ObjectReconstructionFailedMaxAttemptsExceededError",
+    "ObjectReconstructionFailedLineageEvictedError", "OwnerDiedError", "ObjectFetchTimedOutError",
+)  # fmt: skip
+
+
 def _is_death(exc: BaseException, ray: Any) -> bool:
-    """True when a call failed because its actor or node died (not because the job raised)."""
-    lost = tuple(
-        getattr(ray.exceptions, name)
-        for name in ("RayActorError", "ActorDiedError", "ActorUnavailableError", "NodeDiedError")
-        if hasattr(ray.exceptions, name)
-    )
+    """True when a call failed because its actor or node died, or the node holding its result
+    went away (not because the job raised)."""
+    lost = tuple(getattr(ray.exceptions, name) for name in _DEATHS if hasattr(ray.exceptions, name))
     return isinstance(exc, lost) and not isinstance(exc, ray.exceptions.RayTaskError)
 
 

@@ -167,6 +167,25 @@ def _assert_same_stores(got: Path, want: Path) -> None:
         assert a.episode_meta(i) == b.episode_meta(i)
 
 
+def test_a_result_lost_with_its_node_counts_as_a_death_and_a_raising_job_does_not() -> None:
+    """A finished job's result held on a node that is then removed cannot be fetched (Ray raises
+    ObjectReconstructionFailedError for actor results): that job must run again elsewhere, like
+    a dead actor's, not end the collection."""
+    from geohat_data.cluster import _is_death
+
+    ref = "ab" * 20
+    deaths = [
+        ray.exceptions.ObjectReconstructionFailedError(ref),
+        ray.exceptions.OwnerDiedError(ref, None, ""),
+        ray.exceptions.ActorDiedError(),
+        ray.exceptions.NodeDiedError("node gone"),
+    ]
+    assert all(_is_death(exc, ray) for exc in deaths)
+    raised = ray.exceptions.RayTaskError("run", "traceback", ValueError("bad job"))
+    for exc in (raised.as_instanceof_cause(), ValueError("bad job"), ray.exceptions.ObjectFreedError(ref, None, "")):
+        assert not _is_death(exc, ray), exc
+
+
 def test_convert_bags_on_ray_equals_the_local_run(cluster, tmp_path: Path) -> None:
     from geohat_data.sources.bags import convert_bags
     from tests.helpers.bags import write_bag
