@@ -8,6 +8,20 @@ from typing import Any
 import numpy as np
 import pytest
 
+# The files that take longest (serial seconds on the 2-core machine: 465, 292, 178, 102, 98, 96,
+# 76), run first: .ci/test's two processes take whole files in collection order
+# (--dist loadfile --no-loadscope-reorder), so neither ends the run alone on a long file.
+LONGEST_FILES_FIRST = (
+    "test_collect.py", "test_ray.py", "test_evaluate.py", "test_mshab_vendor.py",
+    "test_training.py", "test_dagger.py", "test_store.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
+
+
 # Episode lengths of the shared ManiSkill recording: one long episode, one short, one medium.
 MANISKILL_STEPS_PER_EPISODE = (30, 12, 24)
 

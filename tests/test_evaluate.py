@@ -155,17 +155,15 @@ def test_fewer_executed_steps_replan_more_often(run: Any) -> None:
     from geohat_data.training.cli import evaluate_cmd
 
     kw = {"episodes": 1, "runs": 1, "max_steps": 12, "workers": 0, "progress": False}
-    counts = {}
-    for n in (None, 4, 1):
-        report = evaluate(run.checkpoint, TASK, n_action_steps=n, **kw)
+    reports = {n: evaluate(run.checkpoint, TASK, n_action_steps=n, **kw) for n in (None, 4, 1)}
+    for n, report in reports.items():
         assert report.results[0].steps == 12  # no success in 12 steps: every chunk is counted
-        counts[n] = report.predictions
         assert report.policy["n_action_steps"] == (n or 8)
-    assert counts == {None: 2, 4: 3, 1: 12}
+    assert {n: r.predictions for n, r in reports.items()} == {None: 2, 4: 3, 1: 12}
     with pytest.raises(ValueError, match="execute 1..16"):
         evaluate(run.checkpoint, TASK, n_action_steps=17, **kw)
     # The starting-noise scale is recorded in the report (and runs through a worker process).
-    assert evaluate(run.checkpoint, TASK, **kw).policy["noise_scale"] == 1.0
+    assert reports[None].policy["noise_scale"] == 1.0
     cold = evaluate(run.checkpoint, TASK, noise_scale=0.0, **(kw | {"workers": 1}))
     assert cold.policy["noise_scale"] == 0.0 and cold.predictions == 2
     with pytest.raises(ValueError, match="noise_scale"):
