@@ -8,9 +8,9 @@ a smoke run: ``--demos 4 --minutes 1 --episodes 2``.
 
 Steps (each resumable: rerunning with the same --workdir reuses what is done):
 1. `collect` --demos successful episodes of --task (scripted expert, both RGB-D cameras).
-2. Per variant (GeoHAT; `model.geometry.input=none`): a short calibration run measures the
-   seconds per step, the step budget = --minutes of training at that speed (the cosine schedule
-   spans it), then `train` up to that step (stopped at 1.2 x --minutes in any case).
+2. Per variant (GeoHAT; `model.geometry.input=none`): `train` for --minutes of wall time, the
+   warmup + cosine schedule spanning them (`--lr-schedule-spans time`: the run re-plans its
+   last step from the speed it measures); or, with --steps, exactly that many steps.
 3. `evaluate` the EMA policy on --episodes unseen seeds per run (predict 16, execute 8).
 
 --set KEY=VALUE overrides the config for both variants (e.g. a learning rate for the short
@@ -75,48 +75,23 @@ def _train_variant(
         plan = json.loads(plan_file.read_text())
     elif args.steps:
         # A fixed step budget: runs compare at equal samples whatever else shares the CPU.
-        plan = {"seconds_per_step": args.minutes * 60 / args.steps, "max_steps": args.steps}
-        run_dir.mkdir(parents=True, exist_ok=True)
-        plan_file.write_text(json.dumps(plan))
+        plan = {"spans": "steps", "max_steps": args.steps, "minutes": 1.2 * args.minutes}
     else:
-        calib_dir = work / f"calibrate_{name}"
-        if args.train_devices > 1:
-            calib_summary = _train_ddp(
-                store, args, sets | overrides, calib_dir, args.calib_steps, batch
-            )
-            sps = calib_summary["samples_per_s"] or 1.0
-        else:
-            calib = train(
-                store,
-                args.config,
-                calib_dir,
-                max_steps=args.calib_steps,
-                final_validation=False,
-                **common,
-            )
-            sps = calib.samples_per_s or 1.0
-        s_per_step = batch / sps
-        # Validation every val_every_steps costs a few batches more; 5 % covers it at CPU sizes.
-        steps = max(args.calib_steps + 1, int(0.95 * args.minutes * 60 / s_per_step))
-        plan = {"seconds_per_step": s_per_step, "max_steps": steps}
-        run_dir.mkdir(parents=True, exist_ok=True)
-        plan_file.write_text(json.dumps(plan))
+        # The schedule spans the time: the run re-plans its last step from its own speed (a
+        # short calibration run beforehand was off by 40 % on this shared machine).
+        plan = {"spans": "time", "max_steps": None, "minutes": args.minutes}
+    if "spans" not in plan:  # a plan from before the time budget: a calibrated step count
+        plan = {"spans": "steps", "max_steps": plan["max_steps"], "minutes": 1.2 * args.minutes}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    plan_file.write_text(json.dumps(plan))
     print(
-        f"[{name}] {plan['seconds_per_step']:.3f} s/step -> {plan['max_steps']} steps "
-        f"in ~{args.minutes:g} min"
+        f"[{name}] the schedule ends at "
+        + (f"step {plan['max_steps']}" if plan["spans"] == "steps" else "the time budget")
+        + f"; stopped after {plan['minutes']:g} min in any case"
     )
     t = time.perf_counter()
     if args.train_devices > 1:
-        summary = _train_ddp(
-            store,
-            args,
-            sets | overrides,
-            run_dir,
-            plan["max_steps"],
-            batch,
-            keep,
-            1.2 * args.minutes,
-        )
+        summary = _train_ddp(store, args, sets | overrides, run_dir, plan, batch, keep)
         print(f"[{name}] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s")
         return {
             "train": summary,
@@ -129,7 +104,8 @@ def _train_variant(
         args.config,
         run_dir,
         max_steps=plan["max_steps"],
-        max_time_s=1.2 * args.minutes * 60,
+        max_time_s=plan["minutes"] * 60,
+        lr_schedule_spans=plan["spans"],
         keep_checkpoints=keep,
         **common,
     )
@@ -147,10 +123,9 @@ def _train_ddp(
     args: argparse.Namespace,
     sets: dict[str, Any],
     out_dir: Path,
-    steps: int,
+    plan: dict[str, Any],
     batch: int,
     keep: bool = False,
-    max_minutes: float | None = None,
 ) -> dict[str, Any]:
     """`geohat-data train` with --train-devices DDP processes on the CPU (gloo), batch / N per
     rank (the same samples per step as one process), one torch thread each; in a subprocess
@@ -164,16 +139,16 @@ def _train_ddp(
         raise SystemExit(f"--train-devices {n}: the batch ({batch}) must divide by it")
     cmd = [
         sys.executable, "-m", "geohat_data.cli", "train", "--dataset", str(store),
-        "--config", args.config, "--out", str(out_dir), "--max-steps", str(steps),
-        "--batch-size", str(batch // n), "--accelerator", "cpu", "--devices", str(n),
-        "--strategy", "ddp", "--no-progress",
+        "--config", args.config, "--out", str(out_dir), "--batch-size", str(batch // n),
+        "--accelerator", "cpu", "--devices", str(n), "--strategy", "ddp", "--no-progress",
+        "--max-minutes", str(plan["minutes"]), "--lr-schedule-spans", plan["spans"],
     ]  # fmt: skip
+    if plan["max_steps"]:
+        cmd += ["--max-steps", str(plan["max_steps"])]
     for key, value in sets.items():
         cmd += ["--set", f"{key}={json.dumps(value)}"]
     if keep:
         cmd.append("--keep-checkpoints")
-    if max_minutes is not None:
-        cmd += ["--max-minutes", str(max_minutes)]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     subprocess.run(cmd, env=env, check=True)
     return json.loads((out_dir / "train_summary.json").read_text())
@@ -240,17 +215,11 @@ def main() -> None:
     ap.add_argument("--config", default="geohat_cpu_tiny")
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument(
-        "--calib-steps",
-        type=int,
-        default=None,
-        help="Steps of the timing run that sizes the budget (default 20; 200 with "
-        "--train-devices > 1, whose first steps wait for the last rank to start).",
-    )
-    ap.add_argument(
         "--steps",
         type=int,
         default=None,
-        help="Train exactly this many steps (no calibration; still stopped at 1.2 x --minutes).",
+        help="Train exactly this many steps (the schedule spans them; stopped at 1.2 x --minutes "
+        "in any case). Default: the schedule spans --minutes.",
     )
     ap.add_argument("--workers", type=int, default=2, help="Collection / evaluation processes.")
     ap.add_argument("--workdir", type=Path, default=Path("bench_e2e"))
@@ -315,10 +284,6 @@ def main() -> None:
     )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
-    if args.calib_steps is None:
-        # Measured: 20 DDP steps gave 108 samples/s, 200 gave 267 (the later rank's start-up
-        # stalls the first all-reduces), which sized a 30-minute run at 40 % of its steps.
-        args.calib_steps = 200 if args.train_devices > 1 else 20
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="lightning")
 

@@ -485,3 +485,115 @@ def test_num_nodes_is_lightnings_multi_node_training(store: Path, tmp_path: Path
     assert [p.returncode for p in procs] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
     assert "2 device(s)" in outputs[0], outputs[0][-2000:]
     assert (out / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_a_time_budget_replans_the_cosine_to_end_at_the_deadline_when_the_cpu_slows(
+    store: Path, tmp_path: Path
+) -> None:
+    """lr_schedule_spans='time': halfway through, each step gets slower (as when other work
+    starts on a shared CPU); the run still ends inside its budget with the schedule at its end,
+    because it re-plans its last step from the speed it measures, where a step count fixed from
+    the first part's speed would have run past the deadline."""
+    import time
+
+    import lightning.pytorch as pl
+
+    from geohat_data.training import train
+
+    budget_s = 20.0
+
+    class SlowsDown(pl.Callback):
+        def __init__(self) -> None:
+            self.t0 = time.perf_counter()
+            self.lrs: list[float] = []
+            self.t_end = 0.0
+            self.budget: Any = None
+            self.t_half: float | None = None
+            self.t_first: float | None = None
+            self.steps_at_half = 0
+            self.step_s = 0.0
+
+        def on_train_batch_end(self, trainer: Any, *args: Any) -> None:
+            self.lrs.append(float(trainer.optimizers[0].param_groups[0]["lr"]))
+            now = time.perf_counter()
+            self.t_end = now
+            self.t_first = self.t_first or now
+            if now - self.t0 > budget_s / 2:
+                if self.t_half is None:
+                    self.t_half, self.steps_at_half = now, int(trainer.global_step)
+                    # From here on each step takes twice as long as it did.
+                    self.step_s = (now - self.t_first) / max(1, self.steps_at_half - 1)
+                time.sleep(self.step_s)
+
+        def on_train_end(self, trainer: Any, pl_module: Any) -> None:
+            self.budget = next(cb for cb in trainer.callbacks if hasattr(cb, "plans"))
+
+    probe = SlowsDown()
+    result = train(
+        store,
+        CONFIG,
+        tmp_path,
+        max_time_s=budget_s,
+        lr_schedule_spans="time",
+        batch_size=8,
+        num_workers=0,
+        progress=False,
+        final_validation=False,
+        overrides={**FAST, "training.val_fraction": 0.0},
+        callbacks=[probe],
+    )
+    plans = probe.budget.plans
+    assert probe.t_half is not None and len(plans) >= 3, plans
+    # The run ended at its last plan, inside the budget (counted from the call), with the
+    # cosine at its end.
+    assert result.global_step == plans[-1][1]
+    assert probe.t_end - probe.t0 <= budget_s, probe.t_end - probe.t0
+    peak = max(probe.lrs)
+    assert probe.lrs[-1] < 0.05 * peak, (probe.lrs[-1], peak)
+    # The plan made at full speed, just before the slowdown, was for more steps than were run:
+    # kept, it would have ended past the deadline.
+    before = [total for step, total in plans if step <= probe.steps_at_half]
+    assert before and before[-1] > result.global_step * 1.2, (before[-1], result.global_step)
+
+    # The budget counts across resumes: the same call again finds it spent and trains nothing.
+    again = train(
+        store,
+        CONFIG,
+        tmp_path,
+        max_time_s=budget_s,
+        lr_schedule_spans="time",
+        batch_size=8,
+        num_workers=0,
+        progress=False,
+        final_validation=False,
+        overrides={**FAST, "training.val_fraction": 0.0},
+    )
+    assert again.start_step == result.global_step and again.steps_this_run == 0, again
+    # The budget needs a time to span.
+    with pytest.raises(ValueError, match="max-minutes"):
+        train(store, CONFIG, tmp_path / "b", lr_schedule_spans="time", progress=False)
+
+
+def test_the_time_budgets_cosine_is_diffusers_cosine_at_a_fixed_end() -> None:
+    from diffusers.optimization import get_scheduler
+
+    from geohat_data.training.budget import WarmupCosineToTotal, planned_total_steps
+
+    params = [torch.nn.Parameter(torch.zeros(1))]
+    reference = get_scheduler(
+        "cosine",
+        torch.optim.SGD(params, lr=1.0),
+        num_warmup_steps=10,
+        num_training_steps=100,
+    ).lr_lambdas[0]
+    ours = WarmupCosineToTotal(10, 100)
+    for step in (0, 5, 10, 37, 99, 100):
+        assert ours(step) == pytest.approx(reference(step), abs=1e-12), step
+    assert ours(150) == 0.0
+    ours.total_steps = 200  # re-planned later: the same step is earlier in the cosine
+    assert ours(99) > reference(99)
+    # 50 steps in 10 s, 30 s left: 150 more; none once the time is spent.
+    short = WarmupCosineToTotal(500, 120)  # the budget fits fewer steps than the warmup
+    assert short(30) == pytest.approx(1.0) and short(119) < 0.01
+    assert planned_total_steps(400, 50, 10.0, 30.0) == 550
+    assert planned_total_steps(400, 50, 10.0, -5.0) == 400

@@ -83,6 +83,16 @@ def _devices(value: str) -> int | str:
     "learning-rate schedule still spans --max-steps.",
 )
 @click.option(
+    "--lr-schedule-spans",
+    type=click.Choice(["steps", "time"]),
+    default="steps",
+    show_default=True,
+    help="time: the warmup + cosine schedule ends at --max-minutes (counted from the start, "
+    "loading the data included): the run measures its speed as it goes and re-plans its last "
+    "step, so a busy CPU neither cuts the schedule short nor leaves time unused; --max-steps, "
+    "if given, caps it.",
+)
+@click.option(
     "--set",
     "sets",
     multiple=True,
@@ -160,6 +170,7 @@ def train_cmd(
     out_dir: Path,
     max_steps: int | None,
     max_minutes: float | None,
+    lr_schedule_spans: str,
     sets: tuple[str, ...],
     devices: str,
     accelerator: str,
@@ -190,6 +201,7 @@ def train_cmd(
             out_dir,
             max_steps=max_steps,
             max_time_s=None if max_minutes is None else 60.0 * max_minutes,
+            lr_schedule_spans=lr_schedule_spans,
             devices=_devices(devices),
             accelerator=accelerator,
             strategy=strategy,

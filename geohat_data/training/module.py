@@ -71,6 +71,7 @@ class GeoHATLitModule(pl.LightningModule):
         meta: RunMeta | Mapping[str, Any],
         val_sample_batches: int = 1,
         load_pretrained: bool = False,
+        lr_schedule_spans: str = "steps",
     ) -> None:
         super().__init__()
         self.run = meta if isinstance(meta, RunMeta) else RunMeta.from_dict(meta)
@@ -79,6 +80,10 @@ class GeoHATLitModule(pl.LightningModule):
         self.save_hyperparameters({"meta": self.meta, "val_sample_batches": val_sample_batches})
         self.training_cfg = self.run.training
         self.val_sample_batches = int(val_sample_batches)
+        if lr_schedule_spans not in ("steps", "time"):
+            raise ValueError(f"lr_schedule_spans {lr_schedule_spans!r}: 'steps' or 'time'")
+        # "time": the cosine's end is re-planned by training.budget's callback as the run goes.
+        self.lr_schedule_spans = lr_schedule_spans
         self.policy = build_policy(self.run, load_pretrained=load_pretrained)
         # In named_parameters order, so the EMA's shadow list maps to the same names at load time.
         trainable = {id(p) for p in self.policy.trainable_parameters()}
@@ -183,12 +188,24 @@ class GeoHATLitModule(pl.LightningModule):
         total = (
             self.trainer.max_steps if self.trainer.max_steps > 0 else self.training_cfg.max_steps
         )
-        scheduler = get_scheduler(
-            sched_cfg.name,
-            optimizer,
-            num_warmup_steps=int(sched_cfg.warmup_steps),
-            num_training_steps=int(total),
-        )
+        if self.lr_schedule_spans == "time":
+            from geohat_data.training.budget import WarmupCosineToTotal
+
+            if sched_cfg.name != "cosine":
+                raise ValueError(
+                    f"training/lr_scheduler/name {sched_cfg.name!r}: a schedule over a time "
+                    "budget is the cosine one"
+                )
+            scheduler = torch.optim.lr_scheduler.LambdaLR(
+                optimizer, WarmupCosineToTotal(int(sched_cfg.warmup_steps), int(total))
+            )
+        else:
+            scheduler = get_scheduler(
+                sched_cfg.name,
+                optimizer,
+                num_warmup_steps=int(sched_cfg.warmup_steps),
+                num_training_steps=int(total),
+            )
         return {
             "optimizer": optimizer,
             "lr_scheduler": {"scheduler": scheduler, "interval": "step"},

@@ -27,10 +27,13 @@ from typing import Any
 import torch
 
 from geohat_data.config import ConfigError
+from geohat_data.training.budget import make_time_budget
 from geohat_data.training.config import TrainingConfig, load_train_config
 from geohat_data.training.meta import RunMeta
 
 LAST_CHECKPOINT = "last.ckpt"
+# A run over a time budget with no max_steps ends at the budget; this only bounds the plan.
+TIME_BUDGET_STEP_CAP = 1_000_000_000
 # Run-defining keys of the checkpoint payload: a rerun on the same folder must agree on these.
 _RUN_KEYS = (
     "model_config",
@@ -276,6 +279,7 @@ def train(
     resume: bool = True,
     progress: bool = True,
     max_time_s: float | None = None,
+    lr_schedule_spans: str = "steps",
     keep_checkpoints: bool = False,
     callbacks: Sequence[Any] = (),
     init_from: str | Path | None = None,
@@ -302,6 +306,10 @@ def train(
         resume: continue from <out_dir>/checkpoints/last.ckpt when it exists; False refuses to
             touch a folder that already holds one.
         max_time_s: stop after this much wall time (the checkpoint is still written).
+        lr_schedule_spans: "steps": the cosine ends at max_steps; "time": it ends at max_time_s,
+            counted from this call (loading the data included; across resumes), the run
+            measuring its speed as it goes and re-planning its last step (`training.budget`);
+            max_steps, if given, is then a cap.
         keep_checkpoints: keep every checkpoint_every_steps checkpoint as
             checkpoints/stepNNNNNNN.ckpt (to evaluate success against training time); by
             default only last.ckpt (and best.ckpt) remain.
@@ -316,6 +324,13 @@ def train(
     from geohat_data.training.module import GeoHATLitModule
 
     t0 = time.perf_counter()
+    if lr_schedule_spans == "time" and not max_time_s:
+        raise ValueError(
+            "lr_schedule_spans 'time' (--lr-schedule-spans time) needs a budget: max_time_s "
+            "(--max-minutes)"
+        )
+    if lr_schedule_spans == "time" and max_steps is None:
+        max_steps = TIME_BUDGET_STEP_CAP
     cfg, config_name = _load_config(config, overrides)
     changes = {
         k: int(v)
@@ -375,6 +390,7 @@ def train(
         meta,
         val_sample_batches=val_sample_batches,
         load_pretrained=not start_step and init is None,
+        lr_schedule_spans=lr_schedule_spans,
     )
     if init is not None and not start_step:
         module.start_from(init)
@@ -391,6 +407,11 @@ def train(
     prec = resolve_precision(
         precision if precision is not None else training.precision, accelerator
     )
+    budget = (
+        [make_time_budget(float(max_time_s), training.max_steps, t_origin=t0)]
+        if lr_schedule_spans == "time"
+        else []
+    )
     trainer, monitor = _make_trainer(
         training,
         dm,
@@ -404,7 +425,7 @@ def train(
         max_time_s=max_time_s,
         limit_val_batches=limit_val_batches,
         progress=progress,
-        callbacks=callbacks,
+        callbacks=[*callbacks, *budget],
         keep_checkpoints=keep_checkpoints,
     )
     total_steps = training.max_steps
