@@ -529,19 +529,16 @@ def test_a_time_budget_replans_the_cosine_to_end_at_the_deadline_when_the_cpu_sl
             self.budget = next(cb for cb in trainer.callbacks if hasattr(cb, "plans"))
 
     probe = SlowsDown()
-    result = train(
-        store,
-        CONFIG,
-        tmp_path,
-        max_time_s=budget_s,
-        lr_schedule_spans="time",
-        batch_size=8,
-        num_workers=0,
-        progress=False,
-        final_validation=False,
-        overrides={**FAST, "training.val_fraction": 0.0},
-        callbacks=[probe],
-    )
+    budgeted = {
+        "max_time_s": budget_s,
+        "lr_schedule_spans": "time",
+        "batch_size": 8,
+        "num_workers": 0,
+        "progress": False,
+        "final_validation": False,
+        "overrides": {**FAST, "training.val_fraction": 0.0},
+    }
+    result = train(store, CONFIG, tmp_path, callbacks=[probe], **budgeted)
     plans = probe.budget.plans
     assert probe.t_half is not None and len(plans) >= 3, plans
     # The run ended at its last plan, inside the budget (counted from the call), with the
@@ -556,18 +553,7 @@ def test_a_time_budget_replans_the_cosine_to_end_at_the_deadline_when_the_cpu_sl
     assert before and before[-1] > result.global_step * 1.2, (before[-1], result.global_step)
 
     # The budget counts across resumes: the same call again finds it spent and trains nothing.
-    again = train(
-        store,
-        CONFIG,
-        tmp_path,
-        max_time_s=budget_s,
-        lr_schedule_spans="time",
-        batch_size=8,
-        num_workers=0,
-        progress=False,
-        final_validation=False,
-        overrides={**FAST, "training.val_fraction": 0.0},
-    )
+    again = train(store, CONFIG, tmp_path, **budgeted)
     assert again.start_step == result.global_step and again.steps_this_run == 0, again
     # The budget needs a time to span.
     with pytest.raises(ValueError, match="max-minutes"):
