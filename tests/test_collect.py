@@ -85,6 +85,14 @@ def test_collect_builtin_task_truncates_at_first_success(task_name: str, tmp_pat
     ep = store.load_episode(0)
     assert ep.state.shape[1] == get_task(task_name).state_dim
     assert np.all(np.abs(ep.action) <= 1.0)
+    # A camera whose field of view the task overrides (sensor_configs) is stored with the
+    # intrinsics it rendered with: fx = (width / 2) / tan(fov / 2).
+    overrides = get_task(task_name).env_kwargs.get("sensor_configs", {})
+    for uid, name in get_task(task_name).cameras.items():
+        if "fov" in overrides.get(uid, {}):
+            fx = float(ep.cameras[name].per_step_intrinsics()[0, 0, 0])
+            width = ep.cameras[name].rgb.shape[2]
+            assert fx == pytest.approx(width / 2 / np.tan(overrides[uid]["fov"] / 2), rel=1e-4)
     # The cut is exactly at the first success: replaying the stored actions succeeds at the
     # last stored step and not before it.
     flags = _replay_first_success(task_name, meta["seed"], ep.action)

@@ -111,7 +111,7 @@ def test_families_and_counts() -> None:
         "mshab_set_table": 8,
         "mshab_tidy_house": 18,
         "mshab_prepare_groceries": 18,
-        "builtin": 4,
+        "builtin": 5,
     }
     assert sorted(load_pools()) == [
         "builtin_drawer",

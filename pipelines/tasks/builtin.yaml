@@ -43,6 +43,17 @@ tasks:
     subtask: pick
     target: cube
     expert: {type: scripted, name: pick_cube}
+  # The pick task with a head camera that resolves the cube: ManiSkill's per-camera override
+  # narrows fetch_head's field of view from 2 rad (fx 41 px at 128 px; the cube 1.5 px wide at
+  # the start) to 1 rad (fx 117 px); the wrist camera keeps its own. The scripted expert points
+  # the head at the cube, so the work area stays in view (docs/learning_experiments.md, 7).
+  - name: builtin_pick_cube_narrow_head
+    env_id: GeoHAT-PickCube-v0
+    subtask: pick
+    target: cube
+    env_kwargs:
+      sensor_configs: {fetch_head: {fov: 1.0}}
+    expert: {type: scripted, name: pick_cube}
   - name: builtin_place_cube
     env_id: GeoHAT-PlaceCube-v0
     subtask: place
