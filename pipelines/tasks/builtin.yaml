@@ -44,9 +44,10 @@ tasks:
     target: cube
     expert: {type: scripted, name: pick_cube}
   # The pick task with a head camera that resolves the cube: ManiSkill's per-camera override
-  # narrows fetch_head's field of view from 2 rad (fx 41 px at 128 px; the cube 1.5 px wide at
-  # the start) to 1 rad (fx 117 px); the wrist camera keeps its own. The scripted expert points
-  # the head at the cube, so the work area stays in view (docs/learning_experiments.md, 7).
+  # narrows fetch_head's field of view from 2 rad (fx 41 px at 128 px; the cube 1.6 px wide at
+  # the start) to 1 rad (fx 117 px; 4.4 px); the wrist camera keeps its own. The cube is then in
+  # the head view at the start in 50 % of the episodes (2 rad: 70 %) until the expert turns
+  # the head to it (docs/learning_experiments.md, section 7).
   - name: builtin_pick_cube_narrow_head
     env_id: GeoHAT-PickCube-v0
     subtask: pick
