@@ -77,7 +77,7 @@ def make_time_budget(budget_s: float, max_steps: int, t_origin: float | None = N
             self.t_first: float | None = None
             self.step_first = 0
             self.marks: deque[tuple[float, int]] = deque()  # (time, step) at each plan
-            self.plans: list[tuple[int, int]] = []  # (step, planned total), for the summary
+            self.plans: list[tuple[int, int]] = []  # (step, planned total): how the end moved
 
         def elapsed_s(self) -> float:
             now = time.perf_counter()
@@ -119,7 +119,7 @@ def make_time_budget(budget_s: float, max_steps: int, t_origin: float | None = N
                 trainer.should_stop = True
 
         def state_dict(self) -> dict[str, Any]:
-            return {"elapsed_s": self.elapsed_s(), "budget_s": self.budget_s}
+            return {"elapsed_s": self.elapsed_s()}
 
         def load_state_dict(self, state_dict: dict[str, Any]) -> None:
             self.elapsed_before_s = float(state_dict.get("elapsed_s", 0.0))
