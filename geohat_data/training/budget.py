@@ -74,7 +74,6 @@ def make_time_budget(budget_s: float, max_steps: int, t_origin: float | None = N
             self.budget_s = float(budget_s)
             self.elapsed_before_s = 0.0  # this run's earlier processes (restored on resume)
             self.t_start: float | None = t_origin
-            self.t_first: float | None = None
             self.step_first = 0
             self.marks: deque[tuple[float, int]] = deque()  # (time, step) at each plan
             self.plans: list[tuple[int, int]] = []  # (step, planned total): how the end moved
@@ -95,8 +94,8 @@ def make_time_budget(budget_s: float, max_steps: int, t_origin: float | None = N
             step = int(trainer.global_step)
             now = time.perf_counter()
             # The first step (allocations, loader start-up) is left out of the speed.
-            if self.t_first is None:
-                self.t_first, self.step_first = now, step
+            if not self.marks:
+                self.step_first = step
                 self.marks.append((now, step))
                 return
             if (step - self.step_first) % REPLAN_EVERY_STEPS:
