@@ -83,12 +83,13 @@ def test_collect_builtin_task_truncates_at_first_success(task_name: str, tmp_pat
     assert meta["success_step"] == meta["length"] - 1 and meta["truncated_at_success"]
     assert meta["expert"]["type"] == "scripted"
     ep = store.load_episode(0)
-    assert ep.state.shape[1] == get_task(task_name).state_dim
+    task = get_task(task_name)
+    assert ep.state.shape[1] == task.state_dim
     assert np.all(np.abs(ep.action) <= 1.0)
     # A camera whose field of view the task overrides (sensor_configs) is stored with the
     # intrinsics it rendered with: fx = (width / 2) / tan(fov / 2).
-    overrides = get_task(task_name).env_kwargs.get("sensor_configs", {})
-    for uid, name in get_task(task_name).cameras.items():
+    overrides = task.env_kwargs.get("sensor_configs", {})
+    for uid, name in task.cameras.items():
         if "fov" in overrides.get(uid, {}):
             fx = float(ep.cameras[name].per_step_intrinsics()[0, 0, 0])
             width = ep.cameras[name].rgb.shape[2]
