@@ -17,6 +17,11 @@ checkers. Each failed episode gets the furthest stage it reached:
 - lift: grasped at some step, not at the end (dropped / lost);
 - rest: still grasped at the end, but not back at rest / static in time.
 
+On the drawer tasks (the object is the handle) the stages after approach are: grasp (the gripper
+was never shut near the handle), move (the drawer never reached its open / closed threshold; the
+largest and final opening fractions say how far it went) and rest (it did, but the arm was not
+back at rest / static in time).
+
 --frames N writes a PNG strip (every 10th step, both cameras RGB + depth) of the first N
 episodes into --frames-dir.
 """
@@ -93,7 +98,7 @@ class RecordingEnv:
             "gripper_cmd": float(np.asarray(action, dtype=np.float64).reshape(-1)[7]),
             "fingers": float(qpos[10] + qpos[11]),
         }
-        for key in ("cube_lifted", "obj_at_goal"):
+        for key in ("cube_lifted", "obj_at_goal", "drawer_done", "open_fraction"):
             if key in info:
                 rec[key] = float(_f(info[key])[0])
         self.trace.append(rec)
@@ -126,12 +131,22 @@ def classify(trace: list[dict[str, float]], success: bool, near: float) -> dict[
         "robot_rest_end": bool(trace[-1]["robot_rest"]) if trace else False,
         "static_end": bool(trace[-1]["static"]) if trace else False,
     }
+    drawer = bool(trace) and "drawer_done" in trace[0]
+    if drawer:
+        frac = np.array([r["open_fraction"] for r in trace])
+        facts["open_fraction_max"] = round(float(frac.max()), 3)
+        facts["open_fraction_end"] = round(float(frac[-1]), 3)
     if success:
         stage = "success"
     elif trace and min(r["force_ok"] for r in trace) < 0.5:
         stage = "force"
     elif not near_mask.any():
         stage = "approach"
+    elif drawer:
+        done = np.array([r["drawer_done"] for r in trace]) > 0.5
+        # Both experts close the hand on the bar before they pull / push. The two-finger grasp
+        # test may fail while one finger presses, so "grasp" is: never shut while near.
+        stage = "rest" if done.any() else ("move" if facts["closed_near"] else "grasp")
     elif not grasped.any():
         stage = "grasp"
     elif not grasped[-1]:
@@ -219,7 +234,12 @@ def evaluate_diagnosed(
             f"  seed {r.seed}: {info['stage']:<8} steps {r.steps:>3} min_dist "
             f"{info['min_dist']:.3f} first_near {info['first_near']} close_cmd "
             f"{info['first_close_cmd']} grasp {info['first_grasp']} object in base frame at "
-            f"close {info['obj_base_at_close']}",
+            f"close {info['obj_base_at_close']}"
+            + (
+                f" opening max {info['open_fraction_max']} end {info['open_fraction_end']}"
+                if "open_fraction_max" in info
+                else ""
+            ),
             flush=True,
         )
 
