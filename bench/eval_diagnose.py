@@ -17,10 +17,11 @@ checkers. Each failed episode gets the furthest stage it reached:
 - lift: grasped at some step, not at the end (dropped / lost);
 - rest: still grasped at the end, but not back at rest / static in time.
 
-On the drawer tasks (the object is the handle) the stages after approach are: grasp (the gripper
-was never shut near the handle), move (the drawer never reached its open / closed threshold; the
-largest and final opening fractions say how far it went) and rest (it did, but the arm was not
-back at rest / static in time).
+On the drawer tasks (the object is the handle): rest (the drawer reached its open / closed
+threshold, but the arm was not back at rest / static in time; tested before approach, since a
+policy may push the drawer shut without coming near the handle), then approach, grasp (the
+gripper was never shut near the handle) and move (the drawer never reached its threshold; the
+smallest, largest and final opening fractions say how far it went).
 
 --frames N writes a PNG strip (every 10th step, both cameras RGB + depth) of the first N
 episodes into --frames-dir.
@@ -134,19 +135,22 @@ def classify(trace: list[dict[str, float]], success: bool, near: float) -> dict[
     drawer = bool(trace) and "drawer_done" in trace[0]
     if drawer:
         frac = np.array([r["open_fraction"] for r in trace])
+        facts["open_fraction_min"] = round(float(frac.min()), 3)
         facts["open_fraction_max"] = round(float(frac.max()), 3)
         facts["open_fraction_end"] = round(float(frac[-1]), 3)
     if success:
         stage = "success"
     elif trace and min(r["force_ok"] for r in trace) < 0.5:
         stage = "force"
+    elif drawer and (np.array([r["drawer_done"] for r in trace]) > 0.5).any():
+        # Before the distance test: a policy may push the drawer shut with the back of its hand.
+        stage = "rest"
     elif not near_mask.any():
         stage = "approach"
     elif drawer:
-        done = np.array([r["drawer_done"] for r in trace]) > 0.5
         # Both experts close the hand on the bar before they pull / push. The two-finger grasp
         # test may fail while one finger presses, so "grasp" is: never shut while near.
-        stage = "rest" if done.any() else ("move" if facts["closed_near"] else "grasp")
+        stage = "move" if facts["closed_near"] else "grasp"
     elif not grasped.any():
         stage = "grasp"
     elif not grasped[-1]:
@@ -236,7 +240,8 @@ def evaluate_diagnosed(
             f"{info['first_close_cmd']} grasp {info['first_grasp']} object in base frame at "
             f"close {info['obj_base_at_close']}"
             + (
-                f" opening max {info['open_fraction_max']} end {info['open_fraction_end']}"
+                f" opening min {info['open_fraction_min']} max {info['open_fraction_max']} end "
+                f"{info['open_fraction_end']}"
                 if "open_fraction_max" in info
                 else ""
             ),
