@@ -47,6 +47,27 @@ VARIANTS = {
 DEFAULT_VARIANTS = "geohat,no_geometry"
 
 
+def cpu_speed_gflops(seconds: float = 2.0) -> float:
+    """Single-thread float32 matmul speed (GFLOP/s) over about `seconds`: a yardstick for the
+    machine itself, measured before and after each training, so a run that made fewer steps
+    in its minutes can be told apart from a machine that ran slower (the same recipe's
+    training throughput fell by a third between runs here, with no steal time to show it)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        a, b = torch.randn(256, 256), torch.randn(256, 256)
+        flops, t0 = 0.0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            for _ in range(20):
+                a @ b
+            flops += 20 * 2 * 256**3
+        return flops / (time.perf_counter() - t0) / 1e9
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _train_variant(
     name: str, overrides: dict[str, Any], store: Path, args: argparse.Namespace, work: Path
 ) -> dict[str, Any]:
@@ -89,14 +110,21 @@ def _train_variant(
         + (f"step {plan['max_steps']}" if plan["spans"] == "steps" else "the time budget")
         + f"; stopped after {plan['minutes']:g} min in any case"
     )
+    speed_before = cpu_speed_gflops()
     t = time.perf_counter()
     if args.train_devices > 1:
         summary = _train_ddp(store, args, sets | overrides, run_dir, plan, batch, keep)
-        print(f"[{name}] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s")
+        wall = time.perf_counter() - t
+        speed = [speed_before, cpu_speed_gflops()]
+        print(
+            f"[{name}] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s; "
+            f"CPU yardstick {speed[0]:.1f} / {speed[1]:.1f} GFLOP/s before / after"
+        )
         return {
             "train": summary,
             "plan": plan,
-            "train_wall_s": time.perf_counter() - t,
+            "train_wall_s": wall,
+            "cpu_gflops_before_after": speed,
             "checkpoint": summary["checkpoint"],
         }
     result = train(
@@ -109,11 +137,14 @@ def _train_variant(
         keep_checkpoints=keep,
         **common,
     )
-    print(f"[{name}] {result.summary()}")
+    wall = time.perf_counter() - t
+    speed = [speed_before, cpu_speed_gflops()]
+    print(f"[{name}] {result.summary()}; CPU yardstick {speed[0]:.1f} / {speed[1]:.1f} GFLOP/s")
     return {
         "train": result.to_dict() | {"loss_history": None},
         "plan": plan,
-        "train_wall_s": time.perf_counter() - t,
+        "train_wall_s": wall,
+        "cpu_gflops_before_after": speed,
         "checkpoint": result.checkpoint,
     }
 
