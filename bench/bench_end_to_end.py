@@ -114,38 +114,30 @@ def _train_variant(
     t = time.perf_counter()
     if args.train_devices > 1:
         summary = _train_ddp(store, args, sets | overrides, run_dir, plan, batch, keep)
-        wall = time.perf_counter() - t
-        speed = [speed_before, cpu_speed_gflops()]
-        print(
-            f"[{name}] {summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s; "
-            f"CPU yardstick {speed[0]:.1f} / {speed[1]:.1f} GFLOP/s before / after"
+        line = f"{summary['global_step']} steps, {summary['samples_per_s']:.1f} samples/s"
+        checkpoint = summary["checkpoint"]
+    else:
+        result = train(
+            store,
+            args.config,
+            run_dir,
+            max_steps=plan["max_steps"],
+            max_time_s=plan["minutes"] * 60,
+            lr_schedule_spans=plan["spans"],
+            keep_checkpoints=keep,
+            **common,
         )
-        return {
-            "train": summary,
-            "plan": plan,
-            "train_wall_s": wall,
-            "cpu_gflops_before_after": speed,
-            "checkpoint": summary["checkpoint"],
-        }
-    result = train(
-        store,
-        args.config,
-        run_dir,
-        max_steps=plan["max_steps"],
-        max_time_s=plan["minutes"] * 60,
-        lr_schedule_spans=plan["spans"],
-        keep_checkpoints=keep,
-        **common,
-    )
+        summary, line = result.to_dict() | {"loss_history": None}, result.summary()
+        checkpoint = result.checkpoint
     wall = time.perf_counter() - t
     speed = [speed_before, cpu_speed_gflops()]
-    print(f"[{name}] {result.summary()}; CPU yardstick {speed[0]:.1f} / {speed[1]:.1f} GFLOP/s")
+    print(f"[{name}] {line}; CPU yardstick {speed[0]:.1f} / {speed[1]:.1f} GFLOP/s before / after")
     return {
-        "train": result.to_dict() | {"loss_history": None},
+        "train": summary,
         "plan": plan,
         "train_wall_s": wall,
         "cpu_gflops_before_after": speed,
-        "checkpoint": result.checkpoint,
+        "checkpoint": checkpoint,
     }
 
 
