@@ -26,7 +26,9 @@ from geohat_data.sim.envs.drawer import DRAWER_TRAVEL  # noqa: E402
 from geohat_data.sim.experts import make_expert  # noqa: E402
 from geohat_data.sim.experts.base import Expert  # noqa: E402
 from geohat_data.sim.experts.scripted import (  # noqa: E402
+    BASE_AFTER_APPROACH,
     PHASE_RULES,
+    REACH_TOP_DOWN,
     FetchArmKinematics,
     ScriptedExpert,
 )
@@ -429,3 +431,67 @@ def test_state_phases_continue_a_reach_the_expert_did_not_make(envs: Any) -> Non
     assert "phases" not in ScriptedExpert().describe()  # old stores still resume
     with pytest.raises(ValueError, match="phases"):
         ScriptedExpert(phases="clock")
+
+
+@pytest.mark.parametrize(("task", "reach_phases"), [
+    ("pick", ("pregrasp", "descend", "close")),
+    ("open", ("pregrasp", "reach", "grasp")),
+])  # fmt: skip
+def test_a_held_base_stands_still_while_the_arm_reaches(
+    envs: Any, task: str, reach_phases: tuple[str, ...]
+) -> None:
+    """base_after_approach=hold: from the end of the approach until the lift (pick) or the
+    pull (open) the expert's base command is exactly zero, where track's keeps settling onto
+    the standoff; both still succeed (open pulls from where the base stood). On pick, track's
+    base is at the standoff when the gripper closes (the cube 0.60 m ahead), hold's is where
+    the approach ended, so there the arm has made up the difference."""
+    env = envs(task)
+    # The base controllers the collections use: polar for pick, heading for the drawers.
+    controller = "polar" if task == "pick" else "heading"
+
+    def run(expert: ScriptedExpert, seed: int) -> tuple[float, np.ndarray]:
+        """(largest base command over the reach phases, the cube's xy in the base frame at
+        the first close after the approach) of one successful episode."""
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, obs, np.array([0]))
+        commands, at_close = [], None
+        for _ in range(300):
+            phase = expert._plans[0].phase  # the command below is this phase's
+            action = expert.act(env, obs)[0]
+            if phase in reach_phases:
+                commands.append(np.abs(action[11:13]).max())
+                if at_close is None and action[7] < 0:
+                    at_close = _cube_xy_in_base(obs)
+            obs, _, _, _, info = env.step(np.clip(action, -1, 1))
+            if bool(info["success"][0]):
+                assert len(commands) > 5 and at_close is not None, len(commands)
+                return float(max(commands)), at_close
+        raise AssertionError(f"{task} seed {seed}: no success ({expert._plans[0].phase})")
+
+    off_standoff = {}
+    for mode in BASE_AFTER_APPROACH:
+        commands, closes = zip(
+            *(
+                run(ScriptedExpert(base_controller=controller, base_after_approach=mode), seed)
+                for seed in range(4)
+            ),
+            strict=True,
+        )
+        off_standoff[mode] = np.abs(np.array(closes) - [REACH_TOP_DOWN, 0.0]).max()
+        if mode == "hold":
+            assert max(commands) == 0.0, commands
+        else:
+            assert min(commands) > 1e-3, commands
+    if task == "pick":
+        assert off_standoff["track"] < 0.01 < 0.015 < off_standoff["hold"] < 0.05, off_standoff
+    assert ScriptedExpert(base_after_approach="hold").describe()["base_after_approach"] == "hold"
+    assert "base_after_approach" not in ScriptedExpert().describe()  # old stores still resume
+    assert "approach_tolerance" not in ScriptedExpert().describe()
+    spec = {"type": "scripted", "name": "s", "base_after_approach": "hold"}
+    wide = make_expert({**spec, "approach_tolerance": [0.06, 0.1]})
+    assert wide.base_after_approach == "hold" and wide.approach_tolerance == (0.06, 0.1)
+    assert wide.describe()["approach_tolerance"] == [0.06, 0.1]
+    with pytest.raises(ValueError, match="base_after_approach"):
+        ScriptedExpert(base_after_approach="drift")
+    with pytest.raises(ValueError, match="approach_tolerance"):
+        ScriptedExpert(approach_tolerance=(0.03, 0.0))

@@ -218,6 +218,16 @@ def test_schema_enums_match_code() -> None:
     assert set(defs["state"]["properties"]["terms"]["items"]["enum"]) == set(STATE_TERM_PREFIX)
     extras = defs["state"]["properties"]["privileged_extras"]["items"]["enum"]
     assert set(extras) == set(PRIVILEGED_EXTRA_DIMS)
+    from geohat_data.sim.experts import scripted
+
+    expert = defs["expert"]["properties"]
+    for key, values in {
+        "base_controller": scripted.BASE_CONTROLLERS,
+        "grasp_yaw": scripted.GRASP_YAWS,
+        "phases": scripted.PHASE_RULES,
+        "base_after_approach": scripted.BASE_AFTER_APPROACH,
+    }.items():
+        assert set(expert[key]["enum"]) == set(values), key
 
 
 def test_format_task_table_lists_everything() -> None:

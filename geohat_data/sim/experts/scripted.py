@@ -48,6 +48,7 @@ PULL_SPEED = 0.015  # m per control step while pulling / pushing the drawer
 BASE_CONTROLLERS = ("heading", "polar")
 GRASP_YAWS = ("cube_face", "base")
 PHASE_RULES = ("sequence", "state")
+BASE_AFTER_APPROACH = ("track", "hold")
 # phases "state" (pick): the gripper counts as over the cube within this horizontal distance,
 # the base as close enough to reach from within this distance / yaw of its standoff, and the
 # fingers as open above this summed finger opening (m; fully open ~0.10).
@@ -264,6 +265,8 @@ class ScriptedExpert:
         base_controller: str = "heading",
         grasp_yaw: str = "cube_face",
         phases: str = "sequence",
+        base_after_approach: str = "track",
+        approach_tolerance: tuple[float, float] = (0.03, 0.05),
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
@@ -292,6 +295,20 @@ class ScriptedExpert:
         # below the pregrasp height: descend; base within reach of the standoff: pregrasp), so
         # a policy's own progress is continued instead of undone.
         self.phases = phases
+        if base_after_approach not in BASE_AFTER_APPROACH:
+            raise ValueError(
+                f"base_after_approach must be one of {BASE_AFTER_APPROACH}, "
+                f"got {base_after_approach!r}"
+            )
+        # "track": while the arm reaches, the base keeps settling onto its standoff (base and
+        # arm share the last centimetres). "hold": the base stops where the approach ended
+        # (within `approach_tolerance` of the standoff) and the arm alone makes up the
+        # difference, so a policy sees one base behaviour near the object: stand still.
+        self.base_after_approach = base_after_approach
+        # (m, rad) of the standoff within which the approach ends (the arm at its ready pose).
+        self.approach_tolerance = tuple(float(x) for x in approach_tolerance)
+        if len(self.approach_tolerance) != 2 or min(self.approach_tolerance) <= 0:
+            raise ValueError(f"approach_tolerance must be (m, rad) > 0, got {approach_tolerance}")
         self.task = task
         self.base_gain = base_gain
         self.yaw_gain = yaw_gain
@@ -369,6 +386,16 @@ class ScriptedExpert:
             ),
             **({} if self.grasp_yaw == "cube_face" else {"grasp_yaw": self.grasp_yaw}),
             **({} if self.phases == "sequence" else {"phases": self.phases}),
+            **(
+                {}
+                if self.base_after_approach == "track"
+                else {"base_after_approach": self.base_after_approach}
+            ),
+            **(
+                {}
+                if self.approach_tolerance == (0.03, 0.05)
+                else {"approach_tolerance": list(self.approach_tolerance)}
+            ),
         }
 
     # ------------------------------------------------------------------ state
@@ -482,32 +509,32 @@ class ScriptedExpert:
         )
         look = cube
         above = cube + np.array([0.0, 0.0, PREGRASP_HEIGHT])
+        reach_base = self._reach_base(standoff)
         if self.phases == "state" and plan.phase in ("approach", "pregrasp", "descend"):
             self._pick_phase_from_state(plan, s, standoff, rot)
         if plan.phase == "approach":
-            d, dyaw = self._base_err(s, standoff)
-            if d < 0.03 and dyaw < 0.05 and np.abs(s.arm_q - ready).max() < 0.2:
+            if self._approached(s, standoff, ready):
                 plan.goto("pregrasp")
             return _Command(base=standoff, arm_joint=ready, gripper=1.0, look_at=look)
         if plan.phase == "pregrasp":
             if self._gripper_err(plan, s, above) < 0.015 or plan.t > 40:
                 plan.goto("descend")
                 plan.data["grasp_rot"] = rot
-            return _Command(base=standoff, arm_pos=above, arm_rot=rot, look_at=look)
+            return _Command(base=reach_base, arm_pos=above, arm_rot=rot, look_at=look)
         if plan.phase == "descend":
             grasp = cube + np.array([0.0, 0.0, GRASP_DZ])
             if self._gripper_err(plan, s, grasp) < 0.006 or plan.t > 25:
                 plan.goto("close")
                 plan.data["grasp_pos"] = grasp
             return _Command(
-                base=standoff, arm_pos=grasp, arm_rot=plan.data["grasp_rot"], arm_speed=0.015,
+                base=reach_base, arm_pos=grasp, arm_rot=plan.data["grasp_rot"], arm_speed=0.015,
                 look_at=look,
             )  # fmt: skip
         if plan.phase == "close":
             if plan.t >= 6:
                 plan.goto("lift")
             return _Command(
-                base=standoff, arm_pos=plan.data["grasp_pos"], arm_rot=plan.data["grasp_rot"],
+                base=reach_base, arm_pos=plan.data["grasp_pos"], arm_rot=plan.data["grasp_rot"],
                 gripper=-1.0, look_at=look,
             )  # fmt: skip
         if plan.phase == "lift":
@@ -565,6 +592,21 @@ class ScriptedExpert:
         k = np.round(wrap_angle(ref - cube_yaw) / (np.pi / 2))
         return float(cube_yaw + k * np.pi / 2)
 
+    def _approached(
+        self, s: _State, standoff: tuple[float, float, float], ready: np.ndarray
+    ) -> bool:
+        """The approach is over: the base within `approach_tolerance` of `standoff`, the arm
+        within 0.2 rad of its `ready` posture."""
+        d, dyaw = self._base_err(s, standoff)
+        d_max, yaw_max = self.approach_tolerance
+        return d < d_max and dyaw < yaw_max and np.abs(s.arm_q - ready).max() < 0.2
+
+    def _reach_base(
+        self, standoff: tuple[float, float, float]
+    ) -> tuple[float, float, float] | None:
+        """The base command while the arm reaches: the standoff ("track") or stop ("hold")."""
+        return None if self.base_after_approach == "hold" else standoff
+
     def _retry(self, plan: _Plan, phase: str, s: _State) -> _Command:
         plan.retries += 1
         plan.goto(phase)
@@ -580,9 +622,9 @@ class ScriptedExpert:
         )
         # Where the gripper must be for the cube (held off-centre, maybe) to be at `p`.
         offset = s.obj[:3] - s.gripper[:3]
+        reach_base = self._reach_base(standoff)
         if plan.phase == "approach":
-            d, dyaw = self._base_err(s, standoff)
-            if d < 0.03 and dyaw < 0.05 and np.abs(s.arm_q - ready).max() < 0.2:
+            if self._approached(s, standoff, ready):
                 plan.goto("pre")
             return _Command(base=standoff, arm_joint=ready, gripper=-1.0, look_at=goal)
         if plan.phase == "pre":
@@ -590,7 +632,7 @@ class ScriptedExpert:
             if self._gripper_err(plan, s, above) < 0.015 or plan.t > 40:
                 plan.goto("lower")
                 plan.data["offset"] = offset
-            return _Command(base=standoff, arm_pos=above, arm_rot=rot, gripper=-1.0, look_at=goal)
+            return _Command(base=reach_base, arm_pos=above, arm_rot=rot, gripper=-1.0, look_at=goal)
         if plan.phase == "lower":
             target = goal + np.array([0.0, 0.0, 0.005]) - plan.data["offset"]
             # Never drive the fingertips (0.031 m past the gripper origin) into the table.
@@ -599,14 +641,14 @@ class ScriptedExpert:
                 plan.goto("release")
                 plan.data["release_pos"] = target
             return _Command(
-                base=standoff, arm_pos=target, arm_rot=rot, arm_speed=0.015, gripper=-1.0,
+                base=reach_base, arm_pos=target, arm_rot=rot, arm_speed=0.015, gripper=-1.0,
                 look_at=goal,
             )  # fmt: skip
         if plan.phase == "release":
             if plan.t >= 5:
                 plan.goto("retreat")
             return _Command(
-                base=standoff, arm_pos=plan.data["release_pos"], arm_rot=rot, gripper=1.0,
+                base=reach_base, arm_pos=plan.data["release_pos"], arm_rot=rot, gripper=1.0,
                 look_at=goal,
             )  # fmt: skip
         if plan.phase == "retreat":
@@ -632,31 +674,33 @@ class ScriptedExpert:
             plan.data["standoff"] = self._standoff(handle, yaw, REACH_DRAWER)
         standoff = plan.data["standoff"]
         above = handle + np.array([0.0, 0.0, PREGRASP_HEIGHT])
+        reach_base = self._reach_base(standoff)
         if plan.phase == "approach":
-            d, dyaw = self._base_err(s, standoff)
-            if d < 0.03 and dyaw < 0.05 and np.abs(s.arm_q - ready).max() < 0.2:
+            if self._approached(s, standoff, ready):
                 plan.goto("pregrasp")
             return _Command(base=standoff, arm_joint=ready, gripper=HANDLE_OPEN, look_at=handle)
         if plan.phase == "pregrasp":
             if self._gripper_err(plan, s, above) < 0.015 or plan.t > 40:
                 plan.goto("reach")
             return _Command(
-                base=standoff, arm_pos=above, arm_rot=rot, gripper=HANDLE_OPEN, look_at=handle
+                base=reach_base, arm_pos=above, arm_rot=rot, gripper=HANDLE_OPEN, look_at=handle
             )
         if plan.phase == "reach":
             if self._gripper_err(plan, s, handle) < 0.006 or plan.t > 25:
                 plan.goto("grasp")
                 plan.data["grasp_pos"] = handle.copy()
             return _Command(
-                base=standoff, arm_pos=handle, arm_rot=rot, arm_speed=0.015, gripper=HANDLE_OPEN,
-                look_at=handle,
+                base=reach_base, arm_pos=handle, arm_rot=rot, arm_speed=0.015,
+                gripper=HANDLE_OPEN, look_at=handle,
             )  # fmt: skip
         if plan.phase == "grasp":
             if plan.t >= 5:
                 plan.goto("pull")
                 plan.data.update(s=0.0, opening0=opening, done_t=0)
+                if reach_base is None:  # held: pull / push from where the base stands
+                    plan.data["standoff"] = (float(s.base[0]), float(s.base[1]), standoff[2])
             return _Command(
-                base=standoff, arm_pos=plan.data["grasp_pos"], arm_rot=rot, gripper=-1.0,
+                base=reach_base, arm_pos=plan.data["grasp_pos"], arm_rot=rot, gripper=-1.0,
                 look_at=handle,
             )  # fmt: skip
         if plan.phase == "pull":
@@ -809,4 +853,8 @@ def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
         kwargs["grasp_yaw"] = str(spec["grasp_yaw"])
     if "phases" in spec:
         kwargs["phases"] = str(spec["phases"])
+    if "base_after_approach" in spec:
+        kwargs["base_after_approach"] = str(spec["base_after_approach"])
+    if "approach_tolerance" in spec:
+        kwargs["approach_tolerance"] = tuple(float(x) for x in spec["approach_tolerance"])
     return ScriptedExpert(task=spec.get("task"), **kwargs)
