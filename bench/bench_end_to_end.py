@@ -278,8 +278,9 @@ def main() -> None:
         metavar="KEY=V[,V...]",
         help="Override a key of the task's expert spec for the collection, e.g. "
         "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets), "
-        "base_controller=polar (scripted: the smooth base controller) or grasp_yaw=base "
-        "(scripted pick: a grasp that does not follow the cube's yaw).",
+        "base_controller=polar (scripted: the smooth base controller), grasp_yaw=base "
+        "(scripted pick: a grasp that does not follow the cube's yaw) or "
+        "base_after_approach=hold (scripted: the base stands still while the arm reaches).",
     )
     ap.add_argument(
         "--privileged-extra",
