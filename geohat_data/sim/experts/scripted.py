@@ -49,6 +49,7 @@ BASE_CONTROLLERS = ("heading", "polar")
 GRASP_YAWS = ("cube_face", "base")
 PHASE_RULES = ("sequence", "state")
 BASE_AFTER_APPROACH = ("track", "hold")
+APPROACH_TOLERANCE = (0.03, 0.05)  # default (m, rad) of the standoff that ends the approach
 # phases "state" (pick): the gripper counts as over the cube within this horizontal distance,
 # the base as close enough to reach from within this distance / yaw of its standoff, and the
 # fingers as open above this summed finger opening (m; fully open ~0.10).
@@ -266,7 +267,7 @@ class ScriptedExpert:
         grasp_yaw: str = "cube_face",
         phases: str = "sequence",
         base_after_approach: str = "track",
-        approach_tolerance: tuple[float, float] = (0.03, 0.05),
+        approach_tolerance: tuple[float, float] = APPROACH_TOLERANCE,
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
@@ -393,7 +394,7 @@ class ScriptedExpert:
             ),
             **(
                 {}
-                if self.approach_tolerance == (0.03, 0.05)
+                if self.approach_tolerance == APPROACH_TOLERANCE
                 else {"approach_tolerance": list(self.approach_tolerance)}
             ),
         }
