@@ -35,8 +35,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
@@ -52,11 +50,9 @@ def _spec(args: argparse.Namespace, driver: dict[str, Any]) -> tuple[Any, Any]:
             state={"privileged_extras": [*task.privileged_extras, *args.privileged_extra]}
         )
     spec = rollout_spec_for_task(task)
-    expert = dict(spec.expert)
-    for item in args.expert_set:
-        key, _, value = item.partition("=")
-        values = [yaml.safe_load(v) for v in value.split(",")]
-        expert[key] = values if len(values) > 1 else values[0]
+    from geohat_data.sim.experts import parse_expert_settings
+
+    expert = {**spec.expert, **parse_expert_settings(args.expert_set)}
     return dataclasses.replace(spec, expert=expert, driver=driver), eval_task
 
 

@@ -331,11 +331,9 @@ def main() -> None:
     if noise is not None:
         spec = dataclasses.replace(spec, action_noise=noise)
     if args.expert_set:
-        expert = dict(spec.expert)
-        for item in args.expert_set:
-            key, _, value = item.partition("=")
-            values = [yaml.safe_load(v) for v in value.split(",")]
-            expert[key] = values if len(values) > 1 else values[0]
+        from geohat_data.sim.experts import parse_expert_settings
+
+        expert = {**spec.expert, **parse_expert_settings(args.expert_set)}
         spec = dataclasses.replace(spec, expert=expert)
     report = collect(
         spec,

@@ -13,27 +13,14 @@ the task's ``expert`` (e.g. ``--compare "base_controller=polar" --compare
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import yaml
 
 import geohat_data.sim.envs  # noqa: F401 (registers the built-in envs)
 from geohat_data.sim.envs import BUILTIN_ENV_IDS
+from geohat_data.sim.experts import parse_expert_settings
 from geohat_data.sim.experts.scripted import BASE_CONTROLLERS, make_scripted_expert
-
-
-def parse_setting(text: str) -> dict[str, Any]:
-    """'key=value key=v1,v2' -> {"key": value, "key": [v1, v2]} (values read as YAML)."""
-    out: dict[str, Any] = {}
-    for item in text.split():
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--compare: '{item}' is not KEY=VALUE")
-        values = [yaml.safe_load(v) for v in value.split(",")]
-        out[key] = values if len(values) > 1 else values[0]
-    return out
 
 
 def main() -> None:
@@ -50,7 +37,7 @@ def main() -> None:
     settings = args.compare or [f"base_controller={c}" for c in BASE_CONTROLLERS]
     env = gym.make(BUILTIN_ENV_IDS[args.task], obs_mode="state_dict")
     for label in settings:
-        spec = {"type": "scripted", "name": "compare", **parse_setting(label)}
+        spec = {"type": "scripted", "name": "compare", **parse_expert_settings(label.split())}
         rows = []
         for seed in range(args.seeds):
             expert = make_scripted_expert(spec)

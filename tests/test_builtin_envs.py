@@ -495,3 +495,17 @@ def test_a_held_base_stands_still_while_the_arm_reaches(
         ScriptedExpert(base_after_approach="drift")
     with pytest.raises(ValueError, match="approach_tolerance"):
         ScriptedExpert(approach_tolerance=(0.03, 0.0))
+
+
+def test_expert_settings_parse_as_the_bench_scripts_take_them() -> None:
+    """'KEY=V[,V...]' items: YAML values, a comma makes a list; an item without '=' is refused."""
+    from geohat_data.sim.experts import parse_expert_settings
+
+    settings = parse_expert_settings(["approach_tolerance=0.06,0.1", "base_after_approach=hold"])
+    assert settings == {"approach_tolerance": [0.06, 0.1], "base_after_approach": "hold"}
+    assert make_expert({"type": "scripted", "name": "s", **settings}).approach_tolerance == (
+        0.06,
+        0.1,
+    )
+    with pytest.raises(ValueError, match="grasp_yaw"):
+        parse_expert_settings(["grasp_yaw"])

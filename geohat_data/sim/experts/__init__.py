@@ -29,3 +29,18 @@ def make_expert(spec: dict[str, Any], *, device: str | None = None) -> Expert:
     if device is not None and "device" not in spec:
         spec = {**spec, "device": device}
     return getattr(import_module(module), func)(spec)
+
+
+def parse_expert_settings(items: list[str]) -> dict[str, Any]:
+    """Expert spec overrides from command-line 'KEY=V[,V...]' items (values read as YAML; a
+    comma makes a list), e.g. ["base_controller=polar", "standoff_noise=0.02,0.02,0.0"]."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"expert setting '{item}' is not KEY=VALUE")
+        values = [yaml.safe_load(v) for v in value.split(",")]
+        out[key] = values if len(values) > 1 else values[0]
+    return out
