@@ -171,6 +171,7 @@ def evaluate_diagnosed(
     frames_dir: Path | None,
     near: float,
     seed_offset: int | None = None,
+    base_replan_steps: int | None = None,
 ) -> dict[str, Any]:
     import imageio.v2 as imageio
 
@@ -191,7 +192,7 @@ def evaluate_diagnosed(
     policy = load_policy(checkpoint, device="cpu", use_ema=use_ema)
     task = task_for_policy(get_task(task_name), policy)
     spec = rollout_spec_for_task(task)
-    configure_sampling(policy, n_action_steps)
+    configure_sampling(policy, n_action_steps, base_replan_steps=base_replan_steps)
     seeds = eval_seeds(runs, episodes, EVAL_SEED_OFFSET if seed_offset is None else seed_offset)
     todo = [EvalJob(r, k, s) for r, run in enumerate(seeds) for k, s in enumerate(run)]
     cfg = _RolloutConfig(
@@ -261,6 +262,7 @@ def evaluate_diagnosed(
         "global_step": policy.global_step,
         "use_ema": use_ema,
         "n_action_steps": policy.n_action_steps,
+        "base_replan_steps": policy.base_replan_steps,
         "episodes": episodes,
         "runs": runs,
         "per_run": per_run,
@@ -280,6 +282,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--raw", action="store_true", help="Raw training weights instead of EMA.")
     ap.add_argument("--n-action-steps", type=int, default=None)
+    ap.add_argument(
+        "--base-replan-steps", type=int, default=None,
+        help="Re-plan the base alone every K steps inside a chunk (see `evaluate --help`).",
+    )  # fmt: skip
     ap.add_argument("--frames", type=int, default=0)
     ap.add_argument("--frames-dir", type=Path, default=None)
     ap.add_argument("--near", type=float, default=0.04)
@@ -296,7 +302,7 @@ def main() -> None:
         print(f"{ckpt} ({'raw' if args.raw else 'EMA'} weights)", flush=True)
         rep = evaluate_diagnosed(
             ckpt, args.task, args.episodes, args.runs, not args.raw, args.n_action_steps,
-            args.frames, args.frames_dir, args.near, args.seed_offset,
+            args.frames, args.frames_dir, args.near, args.seed_offset, args.base_replan_steps,
         )  # fmt: skip
         reports.append(rep)
         runs = ", ".join(f"{100 * r:.0f}" for r in rep["per_run"])

@@ -174,6 +174,19 @@ def test_fewer_executed_steps_replan_more_often(run: Any) -> None:
          "--episodes", "1", "--runs", "1", "--workers", "0", "--no-progress"],
     )  # fmt: skip
     assert out.exit_code == 2 and "execute 1..16" in out.output
+    # A base re-plan every 3 steps adds predictions inside each chunk of 8: steps 0, 3, 6, 8
+    # and 11 of 12 (here and through a worker process); the setting is in the report.
+    for workers in (0, 1):
+        replan = evaluate(run.checkpoint, TASK, base_replan_steps=3, **(kw | {"workers": workers}))
+        assert replan.predictions == 5 and replan.results[0].steps == 12
+        assert replan.policy["base_replan_steps"] == 3
+    assert reports[None].policy["base_replan_steps"] is None
+    out = CliRunner().invoke(
+        evaluate_cmd,
+        ["--checkpoint", run.checkpoint, "--task", TASK, "--base-replan-steps", "8",
+         "--episodes", "1", "--runs", "1", "--workers", "0", "--no-progress"],
+    )  # fmt: skip
+    assert out.exit_code == 2 and "re-plan the base every 1..7" in out.output
 
 
 def test_evaluate_end_to_end_on_a_builtin_task(run: Any, tmp_path: Path) -> None:

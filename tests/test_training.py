@@ -292,6 +292,58 @@ def test_receding_horizon_predicts_every_n_action_steps(
     assert calls[-1] == 1
 
 
+def test_a_base_replan_replaces_only_the_queued_base_actions(
+    overfit_run: dict[str, Any], store: Path
+) -> None:
+    """base_replan_steps = 3 with 8 executed per chunk: full chunks at steps 0, 8 and 16, base
+    re-plans at 3, 6, 11 and 14. The arm executes its chunk as predicted; the base takes the
+    latest re-plan's actions for the steps still queued."""
+    from geohat_data.dataset import GeoHATDataset
+    from geohat_data.sim.evaluate import configure_sampling
+    from geohat_data.training import load_policy
+
+    runnable = load_policy(Path(overfit_run["result"].checkpoint), device="cpu")
+    configure_sampling(runnable, base_replan_steps=3)
+    ds = GeoHATDataset(store, split="all", random_crop=False)
+    obs = ds.get_batch([0, 1])
+    chunks: list[np.ndarray] = []
+    original = runnable.predict_chunk
+
+    def recording(*args: Any, **kwargs: Any) -> np.ndarray:
+        out = original(*args, **kwargs)
+        chunks.append(out.copy())  # act() edits the queued actions in place
+        return out
+
+    runnable.predict_chunk = recording  # type: ignore[method-assign]
+    gen = torch.Generator().manual_seed(0)
+    runnable.reset(num_envs=2)
+    due = []
+    executed = []
+    for _ in range(17):
+        due.append((runnable.needs_prediction(), runnable.needs_base_replan()))
+        executed.append(runnable.act(obs, generator=gen))
+    executed_steps = np.stack(executed, axis=1)  # (env, step, A)
+    assert len(chunks) == 7
+    assert [t for t, (full, base) in enumerate(due) if full] == [0, 8, 16]
+    assert [t for t, (full, base) in enumerate(due) if base] == [3, 6, 11, 14]
+    assert all(d in ([], [0, 1]) for pair in due for d in pair)  # both envs at once
+    arm = runnable.action_normalization.arm_dims
+    base = runnable.action_normalization.base_dims
+    first, at3, at6 = chunks[0], chunks[1], chunks[2]
+    np.testing.assert_allclose(executed_steps[:, :8, arm], first[:, :8, arm], atol=1e-6)
+    np.testing.assert_allclose(executed_steps[:, :3, base], first[:, :3, base], atol=1e-6)
+    np.testing.assert_allclose(executed_steps[:, 3:6, base], at3[:, :3, base], atol=1e-6)
+    np.testing.assert_allclose(executed_steps[:, 6:8, base], at6[:, :2, base], atol=1e-6)
+    # A re-plan is a new sample, so the check above tells the two plans apart.
+    assert not np.allclose(at3[:, :3, base], first[:, 3:6, base], atol=1e-6)
+    np.testing.assert_allclose(executed_steps[:, 8:11, arm], chunks[3][:, :3, arm], atol=1e-6)
+    # After an env's reset its counter starts again: only the full prediction is due.
+    runnable.reset(env_ids=[1])
+    assert runnable.needs_prediction() == [1] and runnable.needs_base_replan() == []
+    with pytest.raises(ValueError, match="re-plan the base every 1..7"):
+        configure_sampling(runnable, base_replan_steps=8)
+
+
 def test_rerun_resumes_the_step_count_and_ema(store: Path, tmp_path: Path) -> None:
     from geohat_data.config import ConfigError
     from geohat_data.training import read_checkpoint, train

@@ -146,6 +146,7 @@ class _RolloutConfig:
     use_ema: bool = True
     n_action_steps: int | None = None  # None: the checkpoint's training/n_action_steps
     noise_scale: float = 1.0
+    base_replan_steps: int | None = None  # None: the base follows each chunk like the arm
 
 
 def _video_frame(
@@ -230,7 +231,8 @@ class _EvalHooks:
         for i in active:
             if self.jobs[i].video:  # type: ignore[union-attr]
                 self.frames[i].append(self._frame(obs, i))
-        predicting = bool([i for i in self.policy.needs_prediction() if i in active])
+        due = self.policy.needs_prediction() + self.policy.needs_base_replan()
+        predicting = bool([i for i in due if i in active])
         t = time.perf_counter()
         actions = self.policy.act(obs, generator=self.generator, rngs=self.rngs, active=active)
         if predicting and self.on_predict is not None:
@@ -325,7 +327,7 @@ class EvalSession:
 
         self.cfg = cfg
         self.policy = load_policy(cfg.checkpoint, device="cpu", use_ema=cfg.use_ema)
-        configure_sampling(self.policy, cfg.n_action_steps, cfg.noise_scale)
+        configure_sampling(self.policy, cfg.n_action_steps, cfg.noise_scale, cfg.base_replan_steps)
         self.env = make_env(cfg.spec)
 
     def ready(self) -> None:
@@ -394,11 +396,16 @@ def _run_with_workers(
 
 # ------------------------------------------------------------------------------- evaluate
 def configure_sampling(
-    policy: Any, n_action_steps: int | None = None, noise_scale: float = 1.0
+    policy: Any,
+    n_action_steps: int | None = None,
+    noise_scale: float = 1.0,
+    base_replan_steps: int | None = None,
 ) -> None:
     """Execute the first `n_action_steps` of each predicted chunk instead of the checkpoint's
-    training/n_action_steps (None: keep it), sampling from `noise_scale` x the starting noise;
-    ValueError unless 1 <= n <= the chunk's horizon and noise_scale >= 0."""
+    training/n_action_steps (None: keep it), sampling from `noise_scale` x the starting noise,
+    and re-plan the base alone every `base_replan_steps` steps inside a chunk (None: never);
+    ValueError unless 1 <= n <= the chunk's horizon, noise_scale >= 0 and
+    1 <= base_replan_steps < n (a re-plan at n or later would never come before the next chunk)."""
     if n_action_steps is not None:
         if not 1 <= int(n_action_steps) <= policy.horizon:
             raise ValueError(
@@ -409,6 +416,13 @@ def configure_sampling(
     if not noise_scale >= 0:
         raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
     policy.noise_scale = float(noise_scale)
+    if base_replan_steps is not None and not 1 <= int(base_replan_steps) < policy.n_action_steps:
+        raise ValueError(
+            f"base_replan_steps {base_replan_steps}: the policy executes "
+            f"{policy.n_action_steps} actions per chunk, so re-plan the base every "
+            f"1..{policy.n_action_steps - 1} of them"
+        )
+    policy.base_replan_steps = None if base_replan_steps is None else int(base_replan_steps)
 
 
 def task_for_policy(task: Any, policy: Any) -> Any:
@@ -474,6 +488,7 @@ def evaluate(
     use_ema: bool = True,
     n_action_steps: int | None = None,
     noise_scale: float = 1.0,
+    base_replan_steps: int | None = None,
     progress: bool = True,
     json_out: str | Path | None = None,
     ray: Any = None,
@@ -504,6 +519,8 @@ def evaluate(
             training/n_action_steps, 8 of 16); fewer re-plans more often.
         noise_scale: scale of the sampler's starting noise (1: as trained; 0: the one
             deterministic chunk an observation gives).
+        base_replan_steps: also predict every k executed steps inside a chunk and replace only
+            the base dims of the queued actions (None: the base follows the chunk).
         json_out: also write the report as JSON there.
         ray: a `cluster.RayOptions`: the episodes run in Ray actors (one CPU-sim env each, by
             default one per CPU of the cluster; the checkpoint path must be readable there).
@@ -535,7 +552,7 @@ def evaluate(
             need_expert=False,
         )
     policy = load_policy(checkpoint, device=device, use_ema=use_ema)
-    configure_sampling(policy, n_action_steps, noise_scale)
+    configure_sampling(policy, n_action_steps, noise_scale, base_replan_steps)
     spec_task = task_for_policy(spec_task, policy)
     _check_task_fits(spec_task, policy)
     policy_info = policy.describe()
@@ -560,6 +577,7 @@ def evaluate(
         use_ema=use_ema,
         n_action_steps=policy.n_action_steps,
         noise_scale=policy.noise_scale,
+        base_replan_steps=policy.base_replan_steps,
     )
     todo = [
         EvalJob(r, k, s, video=(r == 0 and k < save_videos))

@@ -129,7 +129,10 @@ class RunnablePolicy:
 
     `predict_chunk(obs)` returns the full unnormalized action chunk (B, H, A) in the
     embodiment's action layout (13 dims for Fetch / MS-HAB, 9 for the real robot); `act(obs)`
-    runs the receding horizon (predict H, execute the first `n_action_steps`, per env).
+    runs the receding horizon (predict H, execute the first `n_action_steps`, per env). With
+    `base_replan_steps` = k set, an env also predicts every k executed steps inside a chunk and
+    the new chunk replaces only the base dims of the actions still queued: the base is closed
+    over the observations more often while the arm keeps the plan it started.
     Observations are either raw env observations (a dict with `sensor_data`, converted by
     `ObservationConverter`) or dataset-format batches (GeoHATDataset's layout, state already
     normalized).
@@ -159,12 +162,16 @@ class RunnablePolicy:
         self.n_action_steps = self.run.n_action_steps
         # Scale of the sampler's starting noise (GeoHATPolicy.predict_action's noise_scale).
         self.noise_scale = 1.0
+        # None: the base follows the chunk like the arm; k: re-plan the base every k steps.
+        self.base_replan_steps: int | None = None
         self.crop_size = self.run.crop_size
         self.rgb_dtype = self.run.rgb_dtype
         bounds = self.embodiment.spec["action"].get("bounds")
         self.action_bounds = tuple(float(b) for b in bounds) if bounds else None
         self._converter: ObservationConverter | None = None
         self._queues: list[list[np.ndarray]] = []
+        # per env: steps executed since its last prediction (full chunk or base re-plan)
+        self._since_plan: list[int] = []
         aux = norms.get("aux")
         self.aux_normalizer = Normalizer.from_dict(aux) if aux and self.run.aux_dim else None
         # env index -> the auxiliary head's raw prediction (K,) made by the last act() call;
@@ -192,6 +199,7 @@ class RunnablePolicy:
             "horizon": self.horizon,
             "n_action_steps": self.n_action_steps,
             "noise_scale": self.noise_scale,
+            "base_replan_steps": self.base_replan_steps,
             "geometry": self.run.model.geometry.input,
             "fusion": self.run.model.fusion,
             "aux_targets": list(self.run.normalizers.get("aux", {}).get("names") or []),
@@ -381,15 +389,26 @@ class RunnablePolicy:
         """Forget queued actions: all envs (optionally resizing to `num_envs`) or `env_ids`."""
         if num_envs is not None:
             self._queues = [[] for _ in range(int(num_envs))]
+            self._since_plan = [0] * int(num_envs)
         elif env_ids is None:
             self._queues = [[] for _ in self._queues]
+            self._since_plan = [0] * len(self._queues)
         else:
             for i in env_ids:
                 self._queues[int(i)] = []
+                self._since_plan[int(i)] = 0
 
     def needs_prediction(self) -> list[int]:
         """Envs whose queue of executable actions is empty."""
         return [i for i, q in enumerate(self._queues) if not q]
+
+    def needs_base_replan(self) -> list[int]:
+        """Envs inside a chunk whose base is due a re-plan (`base_replan_steps` executed
+        since their last prediction); none when base re-planning is off."""
+        k = self.base_replan_steps
+        if k is None:
+            return []
+        return [i for i, q in enumerate(self._queues) if q and self._since_plan[i] >= k]
 
     def act(
         self,
@@ -399,22 +418,33 @@ class RunnablePolicy:
         active: Sequence[int] | None = None,
     ) -> np.ndarray:
         """(num_envs, A) raw actions for this step: the envs whose queues ran out predict a new
-        chunk (only those rows are converted and predicted) and queue its first
-        `n_action_steps` actions. rngs: one per env (depth corruptions)."""
+        chunk and queue its first `n_action_steps` actions; with `base_replan_steps` set, the
+        envs due a base re-plan predict too and take only the new chunk's base dims for the
+        actions they still have queued (one batch for both: only those rows are converted and
+        predicted). rngs: one per env (depth corruptions)."""
         n = int((obs["state"] if "state" in obs else obs["agent"]["qpos"]).shape[0])
         if len(self._queues) != n:
             self.reset(num_envs=n)
         wanted = set(range(n)) if active is None else {int(i) for i in active}
         empty = [i for i in self.needs_prediction() if i in wanted]
+        replan = [i for i in self.needs_base_replan() if i in wanted]
+        rows = sorted(empty + replan)
         self.last_aux = {}
-        if empty:
-            sub_rngs = [rngs[i] for i in empty] if rngs is not None else None
-            chunk = self.predict_chunk(obs, generator=generator, rows=empty, rngs=sub_rngs)
-            for row, i in enumerate(empty):
-                self._queues[i] = list(chunk[row, : self.n_action_steps])
+        if rows:
+            sub_rngs = [rngs[i] for i in rows] if rngs is not None else None
+            chunk = self.predict_chunk(obs, generator=generator, rows=rows, rngs=sub_rngs)
+            base_dims = self.action_normalization.base_dims
+            for row, i in enumerate(rows):
+                if i in empty:
+                    self._queues[i] = list(chunk[row, : self.n_action_steps])
+                else:
+                    for j, queued in enumerate(self._queues[i]):
+                        queued[base_dims] = chunk[row, j, base_dims]
+                self._since_plan[i] = 0
         out = np.zeros((n, self.action_dim), dtype=np.float32)
         for i in sorted(wanted):
             out[i] = self._queues[i].pop(0)
+            self._since_plan[i] += 1
         return out
 
 

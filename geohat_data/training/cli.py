@@ -315,6 +315,13 @@ def train_cmd(
     "deterministic chunk per observation.",
 )
 @click.option(
+    "--base-replan-steps",
+    type=int,
+    default=None,
+    help="Also predict every K executed steps inside a chunk and take only the new chunk's "
+    "base actions (the arm keeps its plan); K < --n-action-steps. Default: never.",
+)
+@click.option(
     "--save-videos",
     type=int,
     default=0,
@@ -365,6 +372,7 @@ def evaluate_cmd(
     depth_dropout: float,
     n_action_steps: int | None,
     noise_scale: float,
+    base_replan_steps: int | None,
     save_videos: int,
     video_dir: Path | None,
     workers: int | None,
@@ -401,7 +409,7 @@ def evaluate_cmd(
             seed_offset=EVAL_SEED_OFFSET if seed_offset is None else seed_offset,
             depth_noise_mm=depth_noise_mm, depth_dropout=depth_dropout, max_steps=max_steps,
             n_action_steps=n_action_steps, noise_scale=noise_scale,
-            workers=workers, num_envs=num_envs, device=device, sim_backend=sim_backend,
+            base_replan_steps=base_replan_steps, workers=workers, num_envs=num_envs, device=device, sim_backend=sim_backend,
             asset_dir=asset_dir, checkpoint_root=checkpoint_root, split=split,
             allow_uneven_scenes=allow_uneven_scenes, allow_seen_seeds=allow_seen_seeds,
             progress=not no_progress, ray=ray_opts,
@@ -444,6 +452,7 @@ def evaluate_cmd(
             depth_dropout=depth_dropout,
             n_action_steps=n_action_steps,
             noise_scale=noise_scale,
+            base_replan_steps=base_replan_steps,
             save_videos=save_videos,
             video_dir=video_dir,
             max_steps=max_steps,
