@@ -168,12 +168,16 @@ def test_fewer_executed_steps_replan_more_often(run: Any) -> None:
     assert cold.policy["noise_scale"] == 0.0 and cold.predictions == 2
     with pytest.raises(ValueError, match="noise_scale"):
         evaluate(run.checkpoint, TASK, noise_scale=-1.0, **kw)
-    out = CliRunner().invoke(
-        evaluate_cmd,
-        ["--checkpoint", run.checkpoint, "--task", TASK, "--n-action-steps", "0",
-         "--episodes", "1", "--runs", "1", "--workers", "0", "--no-progress"],
-    )  # fmt: skip
-    assert out.exit_code == 2 and "execute 1..16" in out.output
+    def cli_refusal(*option: str) -> str:
+        out = CliRunner().invoke(
+            evaluate_cmd,
+            ["--checkpoint", run.checkpoint, "--task", TASK, *option,
+             "--episodes", "1", "--runs", "1", "--workers", "0", "--no-progress"],
+        )  # fmt: skip
+        assert out.exit_code == 2, out.output
+        return out.output
+
+    assert "execute 1..16" in cli_refusal("--n-action-steps", "0")
     # A base re-plan every 3 steps adds predictions inside each chunk of 8: steps 0, 3, 6, 8
     # and 11 of 12 (here and through a worker process); the setting is in the report.
     for workers in (0, 1):
@@ -181,12 +185,7 @@ def test_fewer_executed_steps_replan_more_often(run: Any) -> None:
         assert replan.predictions == 5 and replan.results[0].steps == 12
         assert replan.policy["base_replan_steps"] == 3
     assert reports[None].policy["base_replan_steps"] is None
-    out = CliRunner().invoke(
-        evaluate_cmd,
-        ["--checkpoint", run.checkpoint, "--task", TASK, "--base-replan-steps", "8",
-         "--episodes", "1", "--runs", "1", "--workers", "0", "--no-progress"],
-    )  # fmt: skip
-    assert out.exit_code == 2 and "re-plan the base every 1..7" in out.output
+    assert "re-plan the base every 1..7" in cli_refusal("--base-replan-steps", "8")
 
 
 def test_evaluate_end_to_end_on_a_builtin_task(run: Any, tmp_path: Path) -> None:
