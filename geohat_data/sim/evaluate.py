@@ -231,11 +231,9 @@ class _EvalHooks:
         for i in active:
             if self.jobs[i].video:  # type: ignore[union-attr]
                 self.frames[i].append(self._frame(obs, i))
-        due = self.policy.needs_prediction() + self.policy.needs_base_replan()
-        predicting = bool([i for i in due if i in active])
         t = time.perf_counter()
         actions = self.policy.act(obs, generator=self.generator, rngs=self.rngs, active=active)
-        if predicting and self.on_predict is not None:
+        if self.policy.last_predicted_rows and self.on_predict is not None:
             self.on_predict(time.perf_counter() - t)
         predicted_aux = getattr(self.policy, "last_aux", None)
         truth = self.policy.aux_truth(obs) if predicted_aux else None

@@ -172,6 +172,8 @@ class RunnablePolicy:
         self._queues: list[list[np.ndarray]] = []
         # per env: steps executed since its last prediction (full chunk or base re-plan)
         self._since_plan: list[int] = []
+        # the envs the last act() call predicted for (full chunk or base re-plan)
+        self.last_predicted_rows: list[int] = []
         aux = norms.get("aux")
         self.aux_normalizer = Normalizer.from_dict(aux) if aux and self.run.aux_dim else None
         # env index -> the auxiliary head's raw prediction (K,) made by the last act() call;
@@ -429,6 +431,7 @@ class RunnablePolicy:
         empty = [i for i in self.needs_prediction() if i in wanted]
         replan = [i for i in self.needs_base_replan() if i in wanted]
         rows = sorted(empty + replan)
+        self.last_predicted_rows = rows
         self.last_aux = {}
         if rows:
             sub_rngs = [rngs[i] for i in rows] if rngs is not None else None
