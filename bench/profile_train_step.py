@@ -171,7 +171,10 @@ def main() -> None:
             (
                 "  of which patch_statistics",
                 _time(
-                    lambda: patch_statistics(pm.float(), valid.bool(), patch_size=14), args.steps
+                    lambda: patch_statistics(
+                        pm.float(), valid.bool(), patch_size=policy.cfg.vision.patch_size
+                    ),
+                    args.steps,
                 ),
             )
         )

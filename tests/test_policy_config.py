@@ -15,8 +15,8 @@ from geohat_data.training.config import TrainingConfig, load_train_config
 DEFAULT_TRAINING = TrainingConfig().to_dict()
 
 
-def test_both_shipped_configs_load_complete_and_revalidate() -> None:
-    for name in ("geohat_paper", "geohat_cpu_tiny"):
+def test_shipped_configs_load_complete_and_revalidate() -> None:
+    for name in ("geohat_paper", "geohat_cpu_tiny", "geohat_cpu_fast"):
         cfg = load_train_config(name)
         assert set(cfg) == {"description", "model", "training"}
         assert set(cfg["training"]) == set(DEFAULT_TRAINING)
@@ -107,6 +107,66 @@ def test_defaults_fill_a_partial_file(tmp_path: Path) -> None:
     assert cfg["model"]["decoder"]["top_k"] == 64
     assert cfg["training"]["ema"] == {**DEFAULT_TRAINING["ema"], "power": 0.5}
     assert cfg["training"]["batch_size"] == 64
+
+
+def test_a_base_file_is_merged_under_the_variants_own_keys(tmp_path: Path) -> None:
+    tiny = load_train_config("geohat_cpu_tiny")
+    fast = load_train_config("geohat_cpu_fast")
+    # The variant states only what it changes; everything else is its base's.
+    changed = {
+        ("vision", "depth"): 1,
+        ("vision", "patch_size"): 21,
+        ("vision", "pretrain_grid"): 6,
+        ("decoder", "mlp_ratio"): 2.0,
+        ("decoder", "top_k"): 32,
+    }
+    for (section, key), value in changed.items():
+        assert fast["model"][section][key] == value != tiny["model"][section][key]
+    for section in tiny["model"]:
+        if not isinstance(tiny["model"][section], dict):
+            assert fast["model"][section] == tiny["model"][section]
+            continue
+        for key, value in tiny["model"][section].items():
+            if (section, key) not in changed:
+                assert fast["model"][section][key] == value, (section, key)
+    assert fast["training"] == tiny["training"]
+    assert fast["description"] != tiny["description"]
+
+    # A base by path, two levels deep; overrides still apply last and are validated.
+    mid = tmp_path / "mid.yaml"
+    mid.write_text(yaml.safe_dump({"base": "geohat_cpu_fast", "training": {"batch_size": 16}}))
+    top = tmp_path / "top.yaml"
+    top.write_text(yaml.safe_dump({"base": str(mid), "model": {"decoder": {"top_k": 8}}}))
+    cfg = load_train_config(top, overrides={"training.horizon": 8})
+    assert cfg["model"]["decoder"]["top_k"] == 8
+    assert cfg["model"]["vision"]["patch_size"] == 21
+    assert (cfg["training"]["batch_size"], cfg["training"]["horizon"]) == (16, 8)
+    assert schema_errors(cfg, "train") == []
+
+
+def test_a_bad_base_is_named_with_the_file_that_gives_it(tmp_path: Path) -> None:
+    path = _write(tmp_path, {"base": "no_such_config", "training": {"batch_size": 8}})
+    with pytest.raises(ConfigError) as err:
+        load_train_config(path)
+    assert str(path) in str(err.value) and "no train definition named 'no_such_config'" in str(
+        err.value
+    )
+
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text(yaml.safe_dump({"base": str(b)}))
+    b.write_text(yaml.safe_dump({"base": str(a), "model": {}}))
+    with pytest.raises(ConfigError, match="base chain loops"):
+        load_train_config(a)
+
+    path = _write(tmp_path, {"base": 3, "model": {}})
+    with pytest.raises(ConfigError, match="base must be the name or path"):
+        load_train_config(path)
+
+    # A key the schema does not know is still caught after the merge, naming the variant.
+    path = _write(tmp_path, {"base": "geohat_cpu_tiny", "model": {"vision": {"depht": 1}}})
+    with pytest.raises(ConfigError) as err:
+        load_train_config(path)
+    assert str(path) in str(err.value) and "depht" in str(err.value)
 
 
 def test_overrides_switch_the_ablations_and_are_validated() -> None:

@@ -284,8 +284,25 @@ def test_paper_config_instantiates_and_reports_parameter_counts() -> None:
     assert counts["trainable"] == counts["total"] - counts["backbone"]
 
 
-def test_tiny_config_overfits_a_fixed_batch(dataset: GeoHATDataset, batch: dict[str, Any]) -> None:
-    policy = make_policy(dataset)
+def test_fast_config_has_36_tokens_per_view_and_keeps_the_components(
+    dataset: GeoHATDataset, batch: dict[str, Any]
+) -> None:
+    cfg = PolicyConfig.from_dict(load_train_config("geohat_cpu_fast")["model"])
+    policy = make_policy(dataset, cfg)
+    tokens, key_valid = policy.encode_observation(batch)
+    # 126 px / 21 px patches = 6 x 6 per view, the same field of view as tiny's 9 x 9.
+    assert tokens.shape == (8, 2 * 36, 64) and key_valid.shape == (8, 72)
+    assert policy.fourier is not None and cfg.fusion == "gated"
+    assert cfg.decoder.action_representation == "hybrid" and cfg.decoder.top_k == 32 < 72
+    tiny = make_policy(dataset).parameter_counts()
+    assert policy.parameter_counts()["backbone"] < tiny["backbone"]
+
+
+@pytest.mark.parametrize("config", ["geohat_cpu_tiny", "geohat_cpu_fast"])
+def test_cpu_configs_overfit_a_fixed_batch(
+    dataset: GeoHATDataset, batch: dict[str, Any], config: str
+) -> None:
+    policy = make_policy(dataset, PolicyConfig.from_dict(load_train_config(config)["model"]))
     opt = torch.optim.AdamW(policy.trainable_parameters(), lr=3e-3, weight_decay=0.0)
     gen = torch.Generator().manual_seed(0)
     losses = []
@@ -296,7 +313,7 @@ def test_tiny_config_overfits_a_fixed_batch(dataset: GeoHATDataset, batch: dict[
         opt.step()
         losses.append(loss.item())
     first, last = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
-    print(f"\ntiny overfit: loss {first:.4f} -> {last:.5f} ({first / last:.0f}x) in 200 steps")
+    print(f"\n{config} overfit: loss {first:.4f} -> {last:.5f} ({first / last:.0f}x) in 200 steps")
     assert last < first / 10
     # And sampling reproduces the memorized chunks.
     policy.eval()

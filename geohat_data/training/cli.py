@@ -59,7 +59,7 @@ def _devices(value: str) -> int | str:
     default="geohat_paper",
     show_default=True,
     help="Training config: a name under pipelines/train/ (geohat_paper, "
-    "geohat_cpu_tiny) or a YAML path.",
+    "geohat_cpu_tiny, geohat_cpu_fast) or a YAML path.",
 )
 @click.option(
     "-o",
