@@ -52,8 +52,12 @@ def batch(dataset: GeoHATDataset) -> dict[str, Any]:
     return dataset.get_batch(idx)
 
 
+def model_cfg(config: str, **overrides: Any) -> PolicyConfig:
+    return PolicyConfig.from_dict(load_train_config(config, overrides)["model"])
+
+
 def tiny_cfg(**overrides: Any) -> PolicyConfig:
-    return PolicyConfig.from_dict(load_train_config("geohat_cpu_tiny", overrides)["model"])
+    return model_cfg("geohat_cpu_tiny", **overrides)
 
 
 def make_policy(
@@ -287,7 +291,7 @@ def test_paper_config_instantiates_and_reports_parameter_counts() -> None:
 def test_fast_config_has_36_tokens_per_view_and_keeps_the_components(
     dataset: GeoHATDataset, batch: dict[str, Any]
 ) -> None:
-    cfg = PolicyConfig.from_dict(load_train_config("geohat_cpu_fast")["model"])
+    cfg = model_cfg("geohat_cpu_fast")
     policy = make_policy(dataset, cfg)
     tokens, key_valid = policy.encode_observation(batch)
     # 126 px / 21 px patches = 6 x 6 per view, the same field of view as tiny's 9 x 9.
@@ -302,7 +306,7 @@ def test_fast_config_has_36_tokens_per_view_and_keeps_the_components(
 def test_cpu_configs_overfit_a_fixed_batch(
     dataset: GeoHATDataset, batch: dict[str, Any], config: str
 ) -> None:
-    policy = make_policy(dataset, PolicyConfig.from_dict(load_train_config(config)["model"]))
+    policy = make_policy(dataset, model_cfg(config))
     opt = torch.optim.AdamW(policy.trainable_parameters(), lr=3e-3, weight_decay=0.0)
     gen = torch.Generator().manual_seed(0)
     losses = []
