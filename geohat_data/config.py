@@ -106,3 +106,31 @@ def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str
         else:
             out[key] = copy.deepcopy(value)
     return out
+
+
+def load_with_base(kind: str, path: str | Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The raw mapping of one file of `pipelines/<kind>/`; a file naming a `base` (another file of
+    that folder by name, or a path) is that file's raw mapping with its own keys merged on top,
+    so a variant states only what it changes. Not schema-checked: the caller validates the
+    merged result. Errors name the file at fault, and a base chain that loops is refused."""
+    path = Path(path)
+    data = load_file(path, None)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
+    data = copy.deepcopy(data)
+    if "base" not in data:
+        return data
+    base_name = data.pop("base")
+    if not isinstance(base_name, str) or not base_name:
+        raise ConfigError(
+            f"{path}: base must be the name or path of a {kind} file, got {base_name!r}"
+        )
+    try:
+        base_path = resolve_pipeline(kind, base_name)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: base: {exc}") from exc
+    seen = (*chain, path.resolve())
+    if base_path.resolve() in seen:
+        names = " -> ".join(str(p) for p in (*seen, base_path.resolve()))
+        raise ConfigError(f"{path}: its base chain loops: {names}")
+    return deep_merge(load_with_base(kind, base_path, seen), data)

@@ -13,9 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 import zarr
 
+from geohat_data.config import ConfigError
 from geohat_data.embodiment import Embodiment
+from geohat_data.store.layout import load_layout
 from geohat_data.store.lock import StoreLockedError
 from geohat_data.store.reader import DatasetStore, StoreError, open_store
 from geohat_data.store.validate import validate_store
@@ -102,6 +105,34 @@ def test_reopen_checks_layout(tmp_path: Path, emb: Embodiment) -> None:
     spec = dict(emb.spec, name="other", state={"names": [f"s{i}" for i in range(5)]})
     with pytest.raises(StoreError, match="embodiment"):
         EpisodeWriter(path, embodiment=Embodiment(spec))
+
+
+def test_a_layout_on_a_base_merges_and_a_looping_base_is_refused(tmp_path: Path) -> None:
+    v1, v2 = load_layout("geohat_v1"), load_layout("geohat_v2")
+    assert set(v1["step_arrays"]) <= set(v2["step_arrays"])
+    assert v2["codecs"] == v1["codecs"]
+
+    # A variant by path that changes one codec level; the rest is its base's.
+    variant = tmp_path / "variant.yaml"
+    codec = "image_planar_delta_u8"
+    variant.write_text(
+        yaml.safe_dump({"base": "geohat_v2", "codecs": {codec: {"blosc": {"clevel": 1}}}})
+    )
+    merged = load_layout(str(variant))
+    assert merged["codecs"][codec]["blosc"] == dict(v2["codecs"][codec]["blosc"], clevel=1)
+    assert merged["codecs"][codec]["delta"] == v2["codecs"][codec]["delta"]
+    assert merged["step_arrays"] == v2["step_arrays"]
+
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text(yaml.safe_dump({"base": str(b)}))
+    b.write_text(yaml.safe_dump({"base": str(a)}))
+    with pytest.raises(ConfigError, match="base chain loops"):
+        load_layout(str(a))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"base": "no_such_layout"}))
+    with pytest.raises(ConfigError) as err:
+        load_layout(str(bad))
+    assert str(bad) in str(err.value) and "no layouts definition named" in str(err.value)
 
 
 def test_bad_episodes_are_refused_without_writing(tmp_path: Path, emb: Embodiment) -> None:
@@ -328,12 +359,18 @@ def test_chunk_decoder_reads_what_zarr_reads(tmp_path: Path, emb: Embodiment) ->
             ref = store.read(key, a, b)
             order = cache.held_order(key)
             ref = ref.transpose(order) if order else ref
-            out = np.full(cache.held_layout(key, (b - a, *store.arrays[key].shape[1:])), 3,
-                          dtype=store.arrays[key].dtype)
+            out = np.full(
+                cache.held_layout(key, (b - a, *store.arrays[key].shape[1:])),
+                3,
+                dtype=store.arrays[key].dtype,
+            )
             cache.load_rows([(store, key, a, b, out)], threads=2)
             assert out.dtype == ref.dtype and out.shape == ref.shape, key
             assert np.array_equal(out.view(np.uint8), np.ascontiguousarray(ref).view(np.uint8)), (
-                key, a, b)
+                key,
+                a,
+                b,
+            )
 
     # codecs the decoder does not know: zarr reads them, same result
     group = zarr.open_group(str(tmp_path / "other.zarr"), mode="w", zarr_format=3)
@@ -369,8 +406,12 @@ def test_fixed_scale_fast_path_is_exact() -> None:
         assert fast is not None
         got = np.divide(enc, fast, dtype=np.float32)
         assert np.array_equal(got.view(np.uint32), codec.decode(enc).view(np.uint32)), scale
-    for kw in ({"offset": 1, "scale": 5000}, {"offset": 0, "scale": -5000},
-               {"offset": 0, "scale": 0.1}, {"offset": 0, "scale": 5000, "astype": "<i4"}):
+    for kw in (
+        {"offset": 1, "scale": 5000},
+        {"offset": 0, "scale": -5000},
+        {"offset": 0, "scale": 0.1},
+        {"offset": 0, "scale": 5000, "astype": "<i4"},
+    ):
         kw = {"dtype": "<f4", "astype": "<i2", **kw}
         assert _fast_fixed_scale(FixedScaleOffset(**kw)) is None, kw
 

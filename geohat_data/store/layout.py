@@ -14,8 +14,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec, TransposeCodec
 
 from geohat_data.config import (
     ConfigError,
-    deep_merge,
-    load_file,
+    load_with_base,
     resolve_pipeline,
     validate_against,
 )
@@ -44,13 +43,7 @@ def load_layout(name_or_path: str = DEFAULT_LAYOUT) -> dict[str, Any]:
     """Load and schema-check a layout file (`pipelines/layouts/<name>.yaml` or a path); a
     layout naming a `base` is that layout with its own keys on top."""
     path = resolve_pipeline("layouts", name_or_path)
-    layout = load_file(path)
-    if not isinstance(layout, dict):
-        raise ConfigError(f"{path}: a layout is a mapping")
-    if "base" in layout:
-        own = {k: v for k, v in layout.items() if k != "base"}
-        base = load_layout(str(layout["base"]))
-        layout = deep_merge(base, own)
+    layout = load_with_base("layouts", path)
     validate_against(layout, "layout", str(path))
     for group in ("camera_arrays", "optional_camera_arrays", "step_arrays"):
         for key, spec in layout.get(group, {}).items():

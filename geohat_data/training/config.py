@@ -10,7 +10,6 @@ the dict a checkpoint stores as its `training_config`.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Any
 from geohat_data.config import (
     ConfigError,
     deep_merge,
-    load_file,
+    load_with_base,
     resolve_pipeline,
     validate_against,
 )
@@ -174,7 +173,7 @@ def load_train_config(
     from geohat_data.policy.config import PolicyConfig
 
     path = resolve_pipeline("train", name_or_path)
-    data = _load_with_base(path, ())
+    data = load_with_base("train", path)
     if overrides:
         apply_overrides(data, overrides, str(path))
     validate_against(data, SCHEMA, str(path))
@@ -184,31 +183,3 @@ def load_train_config(
     except (ConfigError, ValueError) as exc:
         raise ConfigError(f"{path}: {exc}") from exc
     return {"description": data.get("description", ""), "model": model, "training": training}
-
-
-def _load_with_base(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
-    """The raw mapping of one train file; a file naming a `base` (another file of
-    pipelines/train/, or a path) is that file's raw mapping with its own keys merged on top, so a
-    variant states only what it changes (the convention of pipelines/layouts/)."""
-    data = load_file(path, None)
-    if not isinstance(data, dict):
-        raise ConfigError(
-            f"{path}: expected a mapping with a 'model' section, got {type(data).__name__}"
-        )
-    data = copy.deepcopy(data)
-    if "base" not in data:
-        return data
-    base_name = data.pop("base")
-    if not isinstance(base_name, str) or not base_name:
-        raise ConfigError(
-            f"{path}: base must be the name or path of a train file, got {base_name!r}"
-        )
-    try:
-        base_path = resolve_pipeline("train", base_name)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: base: {exc}") from exc
-    seen = (*chain, path.resolve())
-    if base_path.resolve() in seen:
-        names = " -> ".join(str(p) for p in (*seen, base_path.resolve()))
-        raise ConfigError(f"{path}: its base chain loops: {names}")
-    return deep_merge(_load_with_base(base_path, seen), data)
