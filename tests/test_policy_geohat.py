@@ -377,6 +377,9 @@ def test_auxiliary_head_trains_on_its_targets_and_feeds_the_decoder_when_asked(
     after = policy.predict_action(obs_of(batch), generator=gen())["action_arm"]
     assert before.abs().max() > 0
     assert torch.equal(before, after) != feed
+    # Fed or not, a prediction returns what the head predicts (evaluate scores it in rollouts).
+    predicted = policy.predict_action(obs_of(batch), generator=gen())["aux"]
+    assert torch.allclose(predicted, policy.predict_aux(obs_of(batch)), atol=1e-6)
 
     rebuilt = GeoHATPolicy.from_init_args(copy.deepcopy(policy.init_args()))
     assert rebuilt.aux_dim == 2 and rebuilt.feeds_aux == feed

@@ -416,9 +416,11 @@ class GeoHATPolicy(nn.Module):
         times `noise_scale` (1: the trained sampler; below 1 a lower-temperature start, 0 one
         deterministic chunk per observation; the same draws are consumed at any scale).
         Dropout follows the module's mode: call eval() first for deterministic actions. A policy
-        that feeds its auxiliary head to the decoder also returns the head's prediction it was
-        conditioned on, "aux" (B, K) normalized."""
-        ctx, aux = self._encode(obs, with_aux=self.feeds_aux)
+        with an auxiliary head also returns the head's prediction, "aux" (B, K) normalized: the
+        values the decoder was conditioned on when the head feeds it, and otherwise still
+        returned (the head costs one small MLP over tokens already encoded), so an evaluation
+        can score a training-only head in the policy's own rollouts."""
+        ctx, aux = self._encode(obs, with_aux=True)
         device = ctx.state_emb.device
         B = ctx.state_emb.shape[0]
         arm = _randn((B, self.horizon, self.arm_dim), generator, device) * noise_scale

@@ -366,7 +366,8 @@ class RunnablePolicy:
         rngs: Sequence[np.random.Generator] | None = None,
     ) -> np.ndarray:
         """(B, H, A) float32 raw actions, clipped to the embodiment's action bounds. The
-        auxiliary prediction the decoder was conditioned on, if any, goes to `last_aux`."""
+        auxiliary head's prediction, if the policy has a head (fed to the decoder or not), goes
+        to `last_aux` in raw units."""
         out = self.predict_normalized(obs, generator=generator, rows=rows, rngs=rngs)
         if "aux" in out and self.aux_normalizer is not None:
             aux = self.aux_normalizer.unnormalize(to_numpy(out["aux"]).astype(np.float64))
