@@ -117,7 +117,6 @@ def load_with_base(kind: str, path: str | Path, chain: tuple[Path, ...] = ()) ->
     data = load_file(path, None)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
-    data = copy.deepcopy(data)
     if "base" not in data:
         return data
     base_name = data.pop("base")
