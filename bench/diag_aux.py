@@ -2,15 +2,17 @@
 targets' own units (meters for a position).
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python bench/diag_aux.py CKPT [--raw] [--store PATH]
-[--at-steps 0,2,5,10]``.
+[--at-steps 0,2,5,10] [--split train]``.
 
 On the validation episodes of the checkpoint's own split (same val_fraction / split seed,
-centre crop, EMA weights unless --raw), every frame's prediction is unnormalized with the
+centre crop, EMA weights unless --raw; `--split train`: the episodes it trained on, to tell an
+error it did not fit from one it did not generalize), every frame's prediction is unnormalized with the
 stored target normalizer and compared with the recorded target. Printed per target: the
 RMSE and the median absolute error over all frames, per fifth of the episode (the cube is
 far in the first fifth, in the gripper in the last), and the RMSE of always predicting the
 validation mean (what a head blind to the images would reach). With --at-steps, also the
-RMSE over the frames at those episode steps (step 0: the start state, before the robot moved).
+RMSE over the frames at those episode steps (step 0: the start state, before the robot moved)
+beside that of always predicting the mean of those frames.
 """
 
 from __future__ import annotations
@@ -30,6 +32,12 @@ def main() -> None:
     ap.add_argument("--store", type=Path, default=None)
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--at-steps", default="", help="comma-separated episode steps, e.g. 0,2,5,10")
+    ap.add_argument(
+        "--split",
+        choices=("val", "train"),
+        default="val",
+        help="the run's held-out episodes (default) or those it trained on",
+    )
     args = ap.parse_args()
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
@@ -42,7 +50,7 @@ def main() -> None:
     norm = pol.aux_normalizer
     if norm is None:
         raise SystemExit(f"{args.checkpoint}: trained without auxiliary targets (aux_state)")
-    ds = pol.validation_dataset(args.store)
+    ds = pol.validation_dataset(args.store, split=args.split)
     pred, true, phase, steps = [], [], [], []
     for start in range(0, len(ds), args.batch):
         idx = np.arange(start, min(start + args.batch, len(ds)))
@@ -58,7 +66,7 @@ def main() -> None:
     step = np.concatenate(steps)
     err = p - t
     blind = t - t.mean(axis=0)
-    print(f"{args.checkpoint}: {ds.num_episodes} val episodes, {len(ds)} frames")
+    print(f"{args.checkpoint}: {ds.num_episodes} {args.split} episodes, {len(ds)} frames")
     header = " | ".join(f"fifth {k + 1}" for k in range(5))
     print(f"{'target':<22} | {'RMSE':>7} | {'median':>7} | {'blind':>7} | {header}")
     names = norm.names or [str(j) for j in range(err.shape[1])]
@@ -75,7 +83,11 @@ def main() -> None:
         at = step == k
         if at.any():
             rmse = np.sqrt(np.mean(err[at] ** 2, axis=0))
-            cols = ", ".join(f"{n} {v:.3f}" for n, v in zip(names, rmse, strict=True))
+            # what the step's own mean would score: how much the head knows beyond the prior
+            spread = np.sqrt(np.mean((t[at] - t[at].mean(axis=0)) ** 2, axis=0))
+            cols = ", ".join(
+                f"{n} {v:.3f} (blind {b:.3f})" for n, v, b in zip(names, rmse, spread, strict=True)
+            )
             print(f"step {k} ({int(at.sum())} frames): RMSE {cols}")
 
 

@@ -66,11 +66,19 @@ def test_a_checkpoints_validation_dataset_is_its_held_out_split(store: Path, run
     from geohat_data.dataset import GeoHATDataset
     from geohat_data.training import load_policy
 
-    val = load_policy(run.checkpoint, device="cpu").validation_dataset()
+    policy = load_policy(run.checkpoint, device="cpu")
+    val = policy.validation_dataset()
     train_set = GeoHATDataset(store, split="train", horizon=16)
     assert val.num_episodes == 1 and train_set.num_episodes == 1
     assert set(val.episode_ids) == set(np.flatnonzero(train_set.episode_is_val))
     assert not val.random_crop and val.crop_size == 126 and val.horizon == 16
+    # split="train": the episodes it trained on, seen as validation sees them (centre crop)
+    seen = policy.validation_dataset(split="train")
+    assert set(seen.episode_ids) == set(train_set.episode_ids)
+    assert not set(seen.episode_ids) & set(val.episode_ids)
+    assert not seen.random_crop and seen.crop_size == 126 and seen.horizon == 16
+    with pytest.raises(ValueError, match="split must be"):
+        policy.validation_dataset(split="all")
 
 
 def test_env_observation_converts_to_the_dataset_frame(store: Path, run: Any) -> None:

@@ -220,19 +220,22 @@ class RunnablePolicy:
             out.setdefault(str(d.get("task")), set()).update(int(s) for s in d.get("seeds", []))
         return out
 
-    def validation_dataset(self, store: str | Path | None = None) -> Any:
+    def validation_dataset(self, store: str | Path | None = None, split: str = "val") -> Any:
         """The held-out episodes of the run's first store (or of `store`) as its validation saw
         them: the run's split (val_fraction, split seed), horizon, crop size, cameras and
-        auxiliary targets, centre crop."""
+        auxiliary targets, centre crop. `split="train"` gives the episodes it trained on, seen
+        the same way (to tell what it did not fit from what it did not generalize to)."""
         from geohat_data.dataset import GeoHATDataset
 
-        split = self.meta.get("split", {})
+        if split not in ("val", "train"):
+            raise ValueError(f"split must be 'val' or 'train', got {split!r}")
+        run_split = self.meta.get("split", {})
         return GeoHATDataset(
             store or Path(self.meta["datasets"][0]["path"]),
             horizon=self.horizon,
-            split="val",
-            val_fraction=split.get("val_fraction", 0.1),
-            split_seed=split.get("split_seed", 0),
+            split=split,
+            val_fraction=run_split.get("val_fraction", 0.1),
+            split_seed=run_split.get("split_seed", 0),
             crop_size=self.crop_size,
             random_crop=False,
             cameras=tuple(self.camera_names),
