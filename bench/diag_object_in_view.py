@@ -7,8 +7,11 @@ Needs a store that records the object position (`--privileged-extra obj_pos_wrt_
 obj_pose_wrt_base) and camera poses (format version 2). At each listed episode step, the
 recorded object centre is taken into the camera frame (`cam_pose_wrt_base`), projected with the
 step's intrinsics and checked against the image bounds and the PointMap (occluded: something
-more than 3 cm nearer at that pixel). Printed per camera and step: the share of episodes where
-it is visible, and the median width in pixels of an object `--size-m` wide at its distance.
+nearer at that pixel than the object's own nearest surface could be, half its diagonal plus
+1 cm: a 4 cm cube's faces are up to 3.5 cm nearer than its centre, so a tighter margin counts
+the cube as hiding itself). Printed per camera and step: the share of episodes where it is
+visible, outside the image and occluded, and the median width in pixels of an object
+`--size-m` wide at its distance.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+
+CLASSES = ("visible", "outside", "occluded")
 
 
 def main() -> None:
@@ -38,31 +43,35 @@ def main() -> None:
     scale = float(st.attrs.get("pointmap", {}).get("scale", 0.2))
     state = st.read("state")
     steps = [int(x) for x in args.at_steps.split(",") if x.strip()]
+    margin = args.size_m * np.sqrt(3.0) / 2 + 0.01
     starts, lengths = st.episode_starts, st.episode_lengths
     for cam in st.cameras:
         pose = st.read(f"{cam}/cam_pose_wrt_base")
         K = st.read(f"{cam}/intrinsic_cv")
         for k in steps:
-            visible, width = [], []
+            seen: list[str] = []  # per episode: "visible", "outside" or "occluded"
+            width = []
             for e in range(st.num_episodes):
                 if k >= int(lengths[e]):
                     continue
                 t = int(starts[e]) + k
                 x, y, z = (np.linalg.inv(pose[t]) @ np.append(state[t, cols], 1.0))[:3]
                 if z <= 0:  # behind the camera
-                    visible.append(False)
+                    seen.append("outside")
                     continue
                 H, W = st.read(f"{cam}/pointmap_valid", t, t + 1).shape[1:3]
                 u, v = K[t, 0, 0] * x / z + K[t, 0, 2], K[t, 1, 1] * y / z + K[t, 1, 2]
-                inside = 0 <= u < W and 0 <= v < H
-                if inside:
-                    nearest = st.read(f"{cam}/pointmap", t, t + 1)[0, int(v), int(u), 2] / scale
-                    inside = not (0 < nearest < z - 0.03)
-                visible.append(inside)
                 width.append(K[t, 0, 0] * args.size_m / z)
+                if not (0 <= u < W and 0 <= v < H):
+                    seen.append("outside")
+                    continue
+                nearest = st.read(f"{cam}/pointmap", t, t + 1)[0, int(v), int(u), 2] / scale
+                seen.append("occluded" if 0 < nearest < z - margin else "visible")
+            share = {c: 100 * seen.count(c) / max(1, len(seen)) for c in CLASSES}
             print(
-                f"{cam:<6} step {k:>3}: visible in {100 * np.mean(visible):5.1f} % of "
-                f"{len(visible)} episodes; {args.size_m * 100:g} cm is "
+                f"{cam:<6} step {k:>3}: visible in {share['visible']:5.1f} % of "
+                f"{len(seen)} episodes (outside the image {share['outside']:.1f} %, occluded "
+                f"{share['occluded']:.1f} %); {args.size_m * 100:g} cm is "
                 f"{np.median(width):.1f} px wide (median)"
             )
 
