@@ -480,6 +480,12 @@ class GeoHATDataset(Dataset):
         """Episodes in this split."""
         return int(self.episode_ids.shape[0])
 
+    @property
+    def sample_steps(self) -> np.ndarray:
+        """(len(self),) each sample's step within its episode (0: the episode's first frame),
+        as a batch's "step" gives it, without loading any sample."""
+        return self._sample_step.copy()
+
     def normalizers_dict(self) -> dict[str, Any]:
         """What a checkpoint needs to normalize inputs and unnormalize outputs."""
         return {

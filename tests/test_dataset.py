@@ -117,6 +117,8 @@ def _assert_trees_equal(a: dict, b: dict) -> None:
 def test_layout_and_windows_equal_raw(ds_all: GeoHATDataset, raw_a: dict) -> None:
     assert len(ds_all) == sum(LENGTHS_A) and ds_all.num_episodes == len(LENGTHS_A)
     b = ds_all.get_batch(np.arange(len(ds_all)))
+    assert ds_all.sample_steps.tolist() == b["step"].tolist()
+    assert int((ds_all.sample_steps == 0).sum()) == len(LENGTHS_A)
     n_arm, n_base = len(ds_all.embodiment.arm_dims), len(ds_all.embodiment.base_dims)
     assert (
         b["rgb"]["head"].shape == (len(ds_all), 3, 126, 126)
