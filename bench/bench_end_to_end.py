@@ -21,7 +21,6 @@ and the expert's own success rate during collection as the reference.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import logging
@@ -30,8 +29,6 @@ import time
 import warnings
 from pathlib import Path
 from typing import Any
-
-import yaml
 
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
@@ -72,15 +69,9 @@ def _train_variant(
     name: str, overrides: dict[str, Any], store: Path, args: argparse.Namespace, work: Path
 ) -> dict[str, Any]:
     from geohat_data.training import train
+    from geohat_data.training.config import parse_overrides
 
-    sets = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        parsed = yaml.safe_load(value)
-        if isinstance(parsed, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
-            with contextlib.suppress(ValueError):
-                parsed = float(parsed)
-        sets[key] = parsed
+    sets = parse_overrides(args.set)
     common = {
         "overrides": {**sets, **overrides} or None,
         "progress": not args.no_progress,

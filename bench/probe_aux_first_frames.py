@@ -41,12 +41,11 @@ def main() -> None:
     logging.getLogger("geohat_data.policy.geohat").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
     import torch
-    import yaml
 
     from geohat_data.policy.config import PolicyConfig
     from geohat_data.policy.geohat import GeoHATPolicy
     from geohat_data.training.checkpoint import load_policy
-    from geohat_data.training.config import load_train_config
+    from geohat_data.training.config import load_train_config, parse_overrides
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -54,13 +53,9 @@ def main() -> None:
     norm = run.aux_normalizer
     if norm is None:
         raise SystemExit(f"{args.checkpoint}: trained without auxiliary targets (aux_state)")
-    overrides = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set {item!r} is not KEY=VALUE")
-        overrides[key] = yaml.safe_load(value)
-    model_cfg = PolicyConfig.from_dict(load_train_config(args.config, overrides)["model"])
+    model_cfg = PolicyConfig.from_dict(
+        load_train_config(args.config, parse_overrides(args.set))["model"]
+    )
     meta = run.run
     policy = GeoHATPolicy(
         model_cfg, meta.state_dim, meta.arm_dim, meta.base_dim,

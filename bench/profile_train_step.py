@@ -26,7 +26,6 @@ os.environ.setdefault("OMP_NUM_THREADS", _THREADS)
 os.environ.setdefault("MKL_NUM_THREADS", _THREADS)
 
 import argparse  # noqa: E402
-import contextlib  # noqa: E402
 import logging  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -37,21 +36,8 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import yaml  # noqa: E402
 
 torch.set_num_threads(int(_THREADS))
-
-
-def _parse_sets(items: list[str]) -> dict[str, Any]:
-    out = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        parsed = yaml.safe_load(value)
-        if isinstance(parsed, str):
-            with contextlib.suppress(ValueError):
-                parsed = float(parsed)
-        out[key] = parsed
-    return out
 
 
 def _meta(store: Path, config: str, sets: dict[str, Any]) -> tuple[Any, Any]:
@@ -103,7 +89,9 @@ def main() -> None:
 
         store = Path(tmp.name) / "profile.zarr"
         bench_train.build_store(store, 8, 100)
-    meta, dm = _meta(store, args.config, _parse_sets(args.set))
+    from geohat_data.training.config import parse_overrides
+
+    meta, dm = _meta(store, args.config, parse_overrides(args.set))
     training = meta.training
     B = int(training.batch_size)
     ds = dm.train_set

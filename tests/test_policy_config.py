@@ -10,7 +10,7 @@ import yaml
 from geohat_data.config import ConfigError, schema_errors
 from geohat_data.policy import PolicyConfig
 from geohat_data.resources import pipelines_dir
-from geohat_data.training.config import TrainingConfig, load_train_config
+from geohat_data.training.config import TrainingConfig, load_train_config, parse_overrides
 
 DEFAULT_TRAINING = TrainingConfig().to_dict()
 
@@ -214,3 +214,26 @@ def test_schema_and_dataclasses_name_the_same_training_keys() -> None:
     for key in DatasetConfig.TRAINING_KEYS:
         default = getattr(TrainingConfig().data, key)
         assert DEFAULT_TRAINING[key] == (list(default) if isinstance(default, tuple) else default)
+
+
+def test_set_items_parse_as_yaml_values_and_a_bad_item_is_named() -> None:
+    """`--set KEY=VALUE` (train, and the bench scripts): YAML values, 1e-3 a float (YAML 1.1 reads
+    it as a string), lists and booleans as such; an item without '=' or with a value YAML cannot
+    read is refused by name. The parsed overrides load."""
+    sets = parse_overrides(
+        ["training.optimizer.lr=1e-3", "model.auxiliary.feed_decoder=true",
+         "training.aux_state=[obj_pos_wrt_base]", "model.auxiliary.weight=10"]
+    )  # fmt: skip
+    assert sets == {
+        "training.optimizer.lr": 1e-3,
+        "model.auxiliary.feed_decoder": True,
+        "training.aux_state": ["obj_pos_wrt_base"],
+        "model.auxiliary.weight": 10,
+    }
+    loaded = load_train_config("geohat_cpu_fast", sets)
+    assert loaded["training"]["optimizer"]["lr"] == 1e-3
+    assert loaded["model"]["auxiliary"]["weight"] == 10
+    with pytest.raises(ConfigError, match="KEY=VALUE.*'training.optimizer.lr'"):
+        parse_overrides(["training.optimizer.lr"])
+    with pytest.raises(ConfigError, match="cannot parse the value"):
+        parse_overrides(["model.fusion=[unclosed"])

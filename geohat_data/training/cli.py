@@ -4,7 +4,6 @@ function, print. Heavy imports stay inside the functions."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import sys
@@ -21,24 +20,15 @@ def _fail(message: str, code: int = 2) -> None:
 
 
 def _parse_sets(items: tuple[str, ...]) -> dict[str, object]:
-    """--set KEY=VALUE pairs; values are YAML (numbers, null, true, lists)."""
-    import yaml
+    """--set KEY=VALUE pairs (`training.config.parse_overrides`); a bad item fails the command."""
+    from geohat_data.config import ConfigError
+    from geohat_data.training.config import parse_overrides
 
-    out: dict[str, object] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            _fail(f"--set expects KEY=VALUE (e.g. model.geometry.input=none), got {item!r}")
-        try:
-            parsed = yaml.safe_load(value)
-        except yaml.YAMLError as exc:
-            _fail(f"--set {item!r}: cannot parse the value: {exc}")
-        if isinstance(parsed, str):
-            # YAML 1.1 reads 1e-3 (no dot) as a string; a number is what was meant.
-            with contextlib.suppress(ValueError):
-                parsed = float(parsed)
-        out[key.strip()] = parsed
-    return out
+    try:
+        return parse_overrides(items)
+    except ConfigError as exc:
+        _fail(str(exc))
+        raise  # unreachable: _fail exits
 
 
 def _devices(value: str) -> int | str:

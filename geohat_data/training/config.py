@@ -10,7 +10,8 @@ the dict a checkpoint stores as its `training_config`.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -135,6 +136,31 @@ def _plain_tuple(x: Any) -> Any:
 
 def _plain_list(x: Any) -> Any:
     return list(x) if isinstance(x, tuple) else x
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """Command-line `--set KEY=VALUE` items -> {dotted key: value}; values are YAML (numbers,
+    null, true, lists). Raises ConfigError naming an item that is not KEY=VALUE or whose value
+    does not parse."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(
+                f"--set expects KEY=VALUE (e.g. model.geometry.input=none), got {item!r}"
+            )
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item!r}: cannot parse the value: {exc}") from exc
+        if isinstance(parsed, str):
+            # YAML 1.1 reads 1e-3 (no dot) as a string; a number is what was meant.
+            with contextlib.suppress(ValueError):
+                parsed = float(parsed)
+        out[key.strip()] = parsed
+    return out
 
 
 def apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: str) -> None:
