@@ -6,8 +6,9 @@ Run: ``OMP_NUM_THREADS=1 .venv/bin/python bench/probe_aux_first_frames.py CKPT
 [--config geohat_cpu_fast] [--set model.vision.patch_size=14 ...] [--max-step 20]
 [--steps 1500] [--batch 32] [--lr 1e-3]``.
 
-CKPT names the run whose store, split, cameras, crop and auxiliary targets are used (e.g. E44's
-checkpoint: the cube position in the base frame); its weights are not. The model comes from
+CKPT names the run whose store (or `--store`: e.g. a larger collection of the same task), split,
+cameras, crop and auxiliary targets are used (e.g. E44's checkpoint: the cube position in the
+base frame); its weights are not. The model comes from
 `--config` and `--set` (as `geohat-data train` takes them), so two rows differ in the encoder
 alone (patch size, depth, width) and not in data or steps. No decoder loss and no rollouts:
 minutes per row. Printed: the held-out RMSE per target at steps 0, 5, 10 (and the steps'
@@ -50,8 +51,7 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     run = load_policy(args.checkpoint, device="cpu")
-    norm = run.aux_normalizer
-    if norm is None:
+    if run.aux_normalizer is None:
         raise SystemExit(f"{args.checkpoint}: trained without auxiliary targets (aux_state)")
     model_cfg = PolicyConfig.from_dict(
         load_train_config(args.config, parse_overrides(args.set))["model"]
@@ -63,6 +63,9 @@ def main() -> None:
     )  # fmt: skip
     train = run.validation_dataset(args.store, split="train")
     val = run.validation_dataset(args.store)
+    # The targets come normalized by the store's own statistics (another store than the run's
+    # has other ones): read the errors back with the same.
+    norm = val.aux_normalizer
     pool = np.flatnonzero(train.sample_steps < args.max_step)
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
