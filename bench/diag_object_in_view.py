@@ -30,6 +30,7 @@ def main() -> None:
     ap.add_argument("--at-steps", default="0,5,10,20,40")
     ap.add_argument("--size-m", type=float, default=0.04, help="object width (m); the cube's")
     args = ap.parse_args()
+    from geohat_data.geometry import POINTMAP_SCALE
     from geohat_data.store.reader import open_store
 
     st = open_store(args.store)
@@ -40,7 +41,7 @@ def main() -> None:
             break
     else:
         raise SystemExit(f"{args.store}: the state records no object position (names: {names})")
-    scale = float(st.attrs.get("pointmap", {}).get("scale", 0.2))
+    scale = float(st.attrs.get("pointmap", {}).get("scale", POINTMAP_SCALE))
     state = st.read("state")
     steps = [int(x) for x in args.at_steps.split(",") if x.strip()]
     margin = args.size_m * np.sqrt(3.0) / 2 + 0.01

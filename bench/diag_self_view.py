@@ -26,6 +26,7 @@ def main() -> None:
     ap.add_argument("--near-m", type=float, default=0.45)
     ap.add_argument("--every", type=int, default=4, help="read every k-th episode")
     args = ap.parse_args()
+    from geohat_data.geometry import POINTMAP_SCALE
     from geohat_data.store.reader import open_store
 
     steps = [int(x) for x in args.at_steps.split(",") if x.strip()]
@@ -33,7 +34,7 @@ def main() -> None:
         st = open_store(path)
         if args.camera not in st.cameras:
             raise SystemExit(f"{path}: no camera {args.camera!r} (has {st.cameras})")
-        scale = float(st.attrs.get("pointmap", {}).get("scale", 0.2))
+        scale = float(st.attrs.get("pointmap", {}).get("scale", POINTMAP_SCALE))
         rows = []
         for k in steps:
             shares = []

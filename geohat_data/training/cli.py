@@ -8,13 +8,14 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import click
 
 from geohat_data.cli_options import mshab_run_options, ray_options, sim_scene_options
 
 
-def _fail(message: str, code: int = 2) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     click.echo(f"error: {message}", err=True)
     sys.exit(code)
 
@@ -28,7 +29,6 @@ def _parse_sets(items: tuple[str, ...]) -> dict[str, object]:
         return parse_overrides(items)
     except ConfigError as exc:
         _fail(str(exc))
-        raise  # unreachable: _fail exits
 
 
 def _devices(value: str) -> int | str:
