@@ -271,7 +271,8 @@ def main() -> None:
         "standoff_noise=0.08,0.08,0.15 (scripted: per-episode base standoff offsets), "
         "base_controller=polar (scripted: the smooth base controller), grasp_yaw=base "
         "(scripted pick: a grasp that does not follow the cube's yaw) or "
-        "base_after_approach=hold (scripted: the base stands still while the arm reaches).",
+        "base_after_approach=hold (scripted: the base stands still while the arm reaches) or "
+        "head_pan_range_rad=0.0,1.57 (scripted: the head never pans right, into the arm).",
     )
     ap.add_argument(
         "--privileged-extra",

@@ -497,6 +497,38 @@ def test_a_held_base_stands_still_while_the_arm_reaches(
         ScriptedExpert(approach_tolerance=(0.03, 0.0))
 
 
+def test_a_head_pan_range_keeps_the_head_within_it_and_the_pick_still_succeeds(envs: Any) -> None:
+    """head_pan_range_rad: the pick expert's head pans no further right than the range allows
+    (within one step's overshoot) where the default pans right beyond it on the same seeds,
+    and it still succeeds (the base turns the cube into view instead)."""
+    env = envs("pick")
+    robot = env.unwrapped.agent.robot
+    pan_index = [j.name for j in robot.get_active_joints()].index("head_pan_joint")
+
+    def rightmost_pan(expert: ScriptedExpert, seed: int) -> float:
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, obs, np.array([0]))
+        pans = []
+        for _ in range(200):
+            obs, _, _, _, info = env.step(np.clip(expert.act(env, obs)[0], -1, 1))
+            pans.append(float(robot.get_qpos()[0, pan_index]))
+            if bool(info["success"][0]):
+                return min(pans)
+        raise AssertionError(f"seed {seed}: no success ({expert._plans[0].phase})")
+
+    seeds = range(4)
+    free = [rightmost_pan(ScriptedExpert(base_controller="polar"), seed) for seed in seeds]
+    left_only = ScriptedExpert(base_controller="polar", head_pan_range_rad=(-0.05, 1.57))
+    limited = [rightmost_pan(left_only, seed) for seed in seeds]
+    assert min(free) < -0.2 < -0.07 < min(limited), (limited, free)
+    assert left_only.describe()["head_pan_range_rad"] == [-0.05, 1.57]
+    assert "head_pan_range_rad" not in ScriptedExpert().describe()  # old stores still resume
+    spec = {"type": "scripted", "name": "s", "head_pan_range_rad": [0.0, 1.0]}
+    assert make_expert(spec).head_pan_range_rad == (0.0, 1.0)
+    with pytest.raises(ValueError, match="head_pan_range_rad"):
+        ScriptedExpert(head_pan_range_rad=(0.5, 0.0))
+
+
 def test_expert_settings_parse_as_the_bench_scripts_take_them() -> None:
     """'KEY=V[,V...]' items: YAML values, a comma makes a list; an item without '=' is refused."""
     from geohat_data.sim.experts import parse_expert_settings

@@ -66,6 +66,7 @@ POLAR_K_BETA = -1.5
 # the drawer tasks keep the heading controller.
 SETTLE_RADIUS_M = 0.02
 DRAWER_OVERSHOOT = 0.01  # pull / push this far past the joint limit so it is reached
+HEAD_PAN_RANGE = (-fetch.HEAD_PAN_LIMIT, fetch.HEAD_PAN_LIMIT)  # default (rad), the joint's
 
 
 # IK seeds for the ready postures (arm joint order): elbow out to the right like the rest
@@ -268,6 +269,7 @@ class ScriptedExpert:
         phases: str = "sequence",
         base_after_approach: str = "track",
         approach_tolerance: tuple[float, float] = APPROACH_TOLERANCE,
+        head_pan_range_rad: tuple[float, float] = HEAD_PAN_RANGE,
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
@@ -310,6 +312,18 @@ class ScriptedExpert:
         self.approach_tolerance = tuple(float(x) for x in approach_tolerance)
         if len(self.approach_tolerance) != 2 or min(self.approach_tolerance) <= 0:
             raise ValueError(f"approach_tolerance must be (m, rad) > 0, got {approach_tolerance}")
+        # Where the head may pan towards the work area (rad; + is left; default Fetch's own
+        # limits). The resting upper arm sits in the head's right half-view: panned right
+        # towards a cube on that side, the head sees the arm instead (the cube hidden in 30-40 %
+        # of the pick demonstrations at steps 3-10). A range that stops short of the right
+        # leaves the turn to the base.
+        low, high = (float(x) for x in head_pan_range_rad)
+        if not -fetch.HEAD_PAN_LIMIT <= low <= high <= fetch.HEAD_PAN_LIMIT:
+            raise ValueError(
+                f"head_pan_range_rad must be (low, high) within +-{fetch.HEAD_PAN_LIMIT}, "
+                f"got {head_pan_range_rad}"
+            )
+        self.head_pan_range_rad = (low, high)
         self.task = task
         self.base_gain = base_gain
         self.yaw_gain = yaw_gain
@@ -396,6 +410,11 @@ class ScriptedExpert:
                 {}
                 if self.approach_tolerance == APPROACH_TOLERANCE
                 else {"approach_tolerance": list(self.approach_tolerance)}
+            ),
+            **(
+                {}
+                if self.head_pan_range_rad == HEAD_PAN_RANGE
+                else {"head_pan_range_rad": list(self.head_pan_range_rad)}
             ),
         }
 
@@ -789,9 +808,7 @@ class ScriptedExpert:
         target = fetch.REST_QPOS[[4, 6, 3]].copy()
         if look_at is not None:
             p = (np.linalg.inv(s.torso) @ np.append(look_at, 1.0))[:3] - fetch.HEAD_PAN_IN_TORSO
-            pan = float(
-                np.clip(np.arctan2(p[1], p[0]), -fetch.HEAD_PAN_LIMIT, fetch.HEAD_PAN_LIMIT)
-            )
+            pan = float(np.clip(np.arctan2(p[1], p[0]), *self.head_pan_range_rad))
             horiz = np.hypot(p[0], p[1]) - fetch.HEAD_TILT_IN_PAN[0]
             tilt = np.arctan2(-(p[2] - fetch.HEAD_TILT_IN_PAN[2]), max(horiz, 1e-3))
             target[0], target[1] = pan, float(np.clip(tilt, *fetch.HEAD_TILT_LIMITS))
@@ -858,4 +875,6 @@ def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
         kwargs["base_after_approach"] = str(spec["base_after_approach"])
     if "approach_tolerance" in spec:
         kwargs["approach_tolerance"] = tuple(float(x) for x in spec["approach_tolerance"])
+    if "head_pan_range_rad" in spec:
+        kwargs["head_pan_range_rad"] = tuple(float(x) for x in spec["head_pan_range_rad"])
     return ScriptedExpert(task=spec.get("task"), **kwargs)
