@@ -272,7 +272,8 @@ def main() -> None:
         "base_controller=polar (scripted: the smooth base controller), grasp_yaw=base "
         "(scripted pick: a grasp that does not follow the cube's yaw) or "
         "base_after_approach=hold (scripted: the base stands still while the arm reaches) or "
-        "head_pan_range_rad=0.0,1.57 (scripted: the head never pans right, into the arm).",
+        "head_pan_range_rad=0.0,1.57 (scripted: the head never pans right, into the arm) or "
+        "base_ramp_steps=15 (scripted: the base speeds up over the approach's first steps).",
     )
     ap.add_argument(
         "--privileged-extra",

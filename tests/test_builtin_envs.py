@@ -529,6 +529,46 @@ def test_a_head_pan_range_keeps_the_head_within_it_and_the_pick_still_succeeds(e
         ScriptedExpert(head_pan_range_rad=(0.5, 0.0))
 
 
+def test_a_base_ramp_slows_the_approachs_first_steps_and_the_pick_still_succeeds(
+    envs: Any,
+) -> None:
+    """base_ramp_steps=N: at the reset the base command is 1 / N of the unramped expert's
+    from the same state, the base has covered less ground N / 2 steps in, and the episode
+    still succeeds."""
+    env = envs("pick")
+    ramp = 10
+
+    def run(expert: ScriptedExpert, seed: int) -> tuple[np.ndarray, float]:
+        """(the first base command, how far the cube moved in the base frame by step N/2)."""
+        obs, _ = env.reset(seed=seed)
+        expert.reset(env, obs, np.array([0]))
+        start, first, moved = _cube_xy_in_base(obs), None, None
+        for t in range(200):
+            action = expert.act(env, obs)[0]
+            first = action[11:13].copy() if first is None else first
+            obs, _, _, _, info = env.step(np.clip(action, -1, 1))
+            if t + 1 == ramp // 2:
+                moved = float(np.linalg.norm(_cube_xy_in_base(obs) - start))
+            if bool(info["success"][0]):
+                assert first is not None and moved is not None
+                return first, moved
+        raise AssertionError(f"seed {seed}: no success ({expert._plans[0].phase})")
+
+    for seed in (0, 2):
+        free_first, free_moved = run(ScriptedExpert(base_controller="polar"), seed)
+        ramp_first, ramp_moved = run(
+            ScriptedExpert(base_controller="polar", base_ramp_steps=ramp), seed
+        )
+        np.testing.assert_allclose(ramp_first, free_first / ramp, atol=1e-6)
+        assert np.abs(free_first).max() > 0.3
+        assert ramp_moved < 0.6 * free_moved, (seed, ramp_moved, free_moved)
+    assert ScriptedExpert(base_ramp_steps=ramp).describe()["base_ramp_steps"] == ramp
+    assert "base_ramp_steps" not in ScriptedExpert().describe()  # old stores still resume
+    assert make_expert({"type": "scripted", "name": "s", "base_ramp_steps": 5}).base_ramp_steps == 5
+    with pytest.raises(ValueError, match="base_ramp_steps"):
+        ScriptedExpert(base_ramp_steps=-1)
+
+
 def test_expert_settings_parse_as_the_bench_scripts_take_them() -> None:
     """'KEY=V[,V...]' items: YAML values, a comma makes a list; an item without '=' is refused."""
     from geohat_data.sim.experts import parse_expert_settings

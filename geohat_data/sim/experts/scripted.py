@@ -270,6 +270,7 @@ class ScriptedExpert:
         base_after_approach: str = "track",
         approach_tolerance: tuple[float, float] = APPROACH_TOLERANCE,
         head_pan_range_rad: tuple[float, float] = HEAD_PAN_RANGE,
+        base_ramp_steps: int = 0,
     ) -> None:
         if task is not None and task not in ("pick", "place", "open", "close"):
             raise ValueError(f"unknown scripted task '{task}'")
@@ -324,6 +325,14 @@ class ScriptedExpert:
                 f"got {head_pan_range_rad}"
             )
         self.head_pan_range_rad = (low, high)
+        # 0: the base drives at once. N: its command is scaled by (t + 1) / N over the first N
+        # steps of the approach, so it covers little ground while the cameras still find the
+        # object (the polar base covers half its way in the first ~10 steps, where the head
+        # sees the cube least well); the arm's rise from rest, at full speed then, tells a
+        # policy how far into the ramp it is.
+        if int(base_ramp_steps) != base_ramp_steps or base_ramp_steps < 0:
+            raise ValueError(f"base_ramp_steps must be an integer >= 0, got {base_ramp_steps}")
+        self.base_ramp_steps = int(base_ramp_steps)
         self.task = task
         self.base_gain = base_gain
         self.yaw_gain = yaw_gain
@@ -416,6 +425,7 @@ class ScriptedExpert:
                 if self.head_pan_range_rad == HEAD_PAN_RANGE
                 else {"head_pan_range_rad": list(self.head_pan_range_rad)}
             ),
+            **({} if self.base_ramp_steps == 0 else {"base_ramp_steps": self.base_ramp_steps}),
         }
 
     # ------------------------------------------------------------------ state
@@ -771,6 +781,8 @@ class ScriptedExpert:
         a[7] = cmd.gripper
         a[8:11] = self._body_action(s, cmd.look_at)
         a[11:13] = self._base_action(s, cmd.base, cmd.base_track)
+        if plan.phase == "approach" and plan.t < self.base_ramp_steps:
+            a[11:13] *= (plan.t + 1) / self.base_ramp_steps
         return np.clip(a, -1.0, 1.0)
 
     def _arm_action(self, plan: _Plan, s: _State, cmd: _Command) -> np.ndarray:
@@ -877,4 +889,6 @@ def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
         kwargs["approach_tolerance"] = tuple(float(x) for x in spec["approach_tolerance"])
     if "head_pan_range_rad" in spec:
         kwargs["head_pan_range_rad"] = tuple(float(x) for x in spec["head_pan_range_rad"])
+    if "base_ramp_steps" in spec:
+        kwargs["base_ramp_steps"] = int(spec["base_ramp_steps"])
     return ScriptedExpert(task=spec.get("task"), **kwargs)
