@@ -870,25 +870,33 @@ class ScriptedExpert:
         return -POLAR_K_RHO * rho * np.cos(alpha), POLAR_K_ALPHA * alpha
 
 
+def _floats(values: Any) -> tuple[float, ...]:
+    return tuple(float(x) for x in values)
+
+
+# Expert spec key -> how its value becomes the constructor argument (None: passed as is).
+_SPEC_ARGS: dict[str, Any] = {
+    "base_gain": None,
+    "yaw_gain": None,
+    "base_speed": None,
+    "yaw_speed": None,
+    "ik_iters": int,
+    "standoff_noise": _floats,
+    "base_controller": str,
+    "grasp_yaw": str,
+    "phases": str,
+    "base_after_approach": str,
+    "approach_tolerance": _floats,
+    "head_pan_range_rad": _floats,
+    "base_ramp_steps": int,
+}
+
+
 def make_scripted_expert(spec: dict[str, Any]) -> ScriptedExpert:
     """Factory for `experts.make_expert({"type": "scripted", "task": ..., ...})`."""
-    kwargs = {k: spec[k] for k in ("base_gain", "yaw_gain", "base_speed", "yaw_speed") if k in spec}
-    if "ik_iters" in spec:
-        kwargs["ik_iters"] = int(spec["ik_iters"])
-    if "standoff_noise" in spec:
-        kwargs["standoff_noise"] = tuple(float(x) for x in spec["standoff_noise"])
-    if "base_controller" in spec:
-        kwargs["base_controller"] = str(spec["base_controller"])
-    if "grasp_yaw" in spec:
-        kwargs["grasp_yaw"] = str(spec["grasp_yaw"])
-    if "phases" in spec:
-        kwargs["phases"] = str(spec["phases"])
-    if "base_after_approach" in spec:
-        kwargs["base_after_approach"] = str(spec["base_after_approach"])
-    if "approach_tolerance" in spec:
-        kwargs["approach_tolerance"] = tuple(float(x) for x in spec["approach_tolerance"])
-    if "head_pan_range_rad" in spec:
-        kwargs["head_pan_range_rad"] = tuple(float(x) for x in spec["head_pan_range_rad"])
-    if "base_ramp_steps" in spec:
-        kwargs["base_ramp_steps"] = int(spec["base_ramp_steps"])
+    kwargs = {
+        key: spec[key] if convert is None else convert(spec[key])
+        for key, convert in _SPEC_ARGS.items()
+        if key in spec
+    }
     return ScriptedExpert(task=spec.get("task"), **kwargs)
