@@ -7,12 +7,12 @@ Run: ``OMP_NUM_THREADS=1 .venv/bin/python bench/diag_aux.py CKPT [--raw] [--stor
 On the validation episodes of the checkpoint's own split (same val_fraction / split seed,
 centre crop, EMA weights unless --raw; `--split train`: the episodes it trained on, to tell an
 error it did not fit from one it did not generalize), every frame's prediction is
-unnormalized with the stored target normalizer and compared with the recorded target. Printed per target: the
-RMSE and the median absolute error over all frames, per fifth of the episode (the cube is
-far in the first fifth, in the gripper in the last), and the RMSE of always predicting the
-validation mean (what a head blind to the images would reach). With --at-steps, also the
-RMSE over the frames at those episode steps (step 0: the start state, before the robot moved)
-beside that of always predicting the mean of those frames.
+unnormalized with the stored target normalizer and compared with the recorded target.
+Printed per target: the RMSE and the median absolute error over all frames, per fifth of the
+episode (the cube is far in the first fifth, in the gripper in the last), and the RMSE of
+always predicting the validation mean (what a head blind to the images would reach). With
+--at-steps, also the RMSE over the frames at those episode steps (step 0: the start state,
+before the robot moved) beside that of always predicting the mean of those frames.
 """
 
 from __future__ import annotations
